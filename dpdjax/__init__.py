@@ -1,0 +1,19 @@
+"""dpdjax: a differentiable JAX simulator of direct position determination (DPD) and a jitted
+multi-agent RL trainer that learns station geometry (Li et al. 2021, corrected and extended).
+
+Public API:
+  physics:   Scenario, World, make_scenario, mean_signal, synthesize
+  estimator: dpd_cost, estimate, rmse
+  crlb:      crlb (eq. 15), crlb_fim (Slepian-Bangs), fisher_information (closed form), error_bound
+"""
+
+from dpdjax.crlb import crlb, crlb_closed_form, crlb_fim, error_bound, fisher_information
+from dpdjax.estimator import dpd_cost, dpd_statistic, estimate, rmse
+from dpdjax.physics import Scenario, World, make_scenario, mean_signal, synthesize
+
+__all__ = [
+    "Scenario", "World", "make_scenario", "mean_signal", "synthesize",
+    "dpd_cost", "dpd_statistic", "estimate", "rmse",
+    "crlb", "crlb_fim", "crlb_closed_form", "fisher_information", "error_bound",
+]
+__version__ = "0.1.0"

@@ -1,0 +1,218 @@
+"""Cramér–Rao bound on the emitter position: eq. 15 (corrected), Slepian–Bangs, closed form.
+
+Three independent routes to the same 2x2 bound (DESIGN.md section 3):
+
+* :func:`crlb` — the corrected eq. 15 with explicit matrices (rows ordered (j, l, m)):
+
+      A_bar = W_bar^-1/2 Gamma H,   D_bar = W_bar^-1/2 [dGamma/dx, dGamma/dy] (I_2 (x) H),
+      Omega = P_perp D_bar (I_2 (x) b),   P_perp = I - A_bar A_bar^+,
+      CRLB  = (1 / 2K) [Re(Omega^H Omega)]^-1,    W_bar = G^-1 (x) W,  G = diag(S_j / K).
+
+* :func:`crlb_fim` — the Slepian–Bangs Fisher information FIM = 2 Re(J^H W^-1 J) over
+  (x, y, Re b_l, Im b_l), J = ``jax.jacfwd`` of :func:`dpdjax.physics.mean_signal`, with the
+  gains Schur-complemented out.
+
+* :func:`fisher_information` — the closed form. For a centred ULA and frequency-flat unknown
+  gains, concentrating out b_l removes the weighted means of the phase derivatives, and the
+  cross terms vanish (sum_m d_m = 0), so station l contributes a rank-one bearing (AOA) term
+  and a rank-one range (TOA) term:
+
+      F_l = eta_l [ kappa^2 D2 sin^2(gamma_l) / r_l^2  e_perp e_perp^T  +  M B2 / c^2  e e^T ],
+      eta_l = 2 |b_l|^2 S / sigma_l^2,   S = sum_jk |s(j,k)|^2,   D2 = sum_m d_m^2,
+      B2 = sum_j S_j (w_j - w_bar)^2 / S,   w_bar = sum_j S_j w_j / S,
+
+  with r_l the range, e the unit vector from station to emitter, e_perp its normal and
+  gamma_l the angle between the array axis and e. It is exact for this module's model, costs
+  O(L) per geometry and is accurate in float32 (no large phases, no cancellation), so
+  :func:`error_bound` uses it. Eq. 15 stays as the general reference path.
+
+All three are differentiable in the stations and the emitter and never return NaN: ranges
+are floored at ``MIN_RANGE`` and a singular information matrix gives a bound of +inf with a
+zero (finite) gradient.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from dpdjax.physics import (SPEED_OF_LIGHT, Scenario, direction, element_offsets, mean_signal,
+                            response, safe_norm, wavenumber)
+
+Array = jax.Array
+
+MIN_RANGE = 1e-3  # m; the far-field model is meaningless closer than this anyway
+
+
+def _safe_inv2(f: Array) -> Array:
+    """Inverse of a symmetric 2x2 matrix; +inf entries where it is singular (finite grads)."""
+    det = f[..., 0, 0] * f[..., 1, 1] - f[..., 0, 1] * f[..., 1, 0]
+    scale = jnp.abs(f[..., 0, 0]) + jnp.abs(f[..., 1, 1])
+    ok = det > 1e-12 * scale ** 2 if f.dtype == jnp.float64 else det > 1e-7 * scale ** 2
+    det_safe = jnp.where(ok, det, 1.0)
+    adj = jnp.stack([jnp.stack([f[..., 1, 1], -f[..., 0, 1]], -1),
+                     jnp.stack([-f[..., 1, 0], f[..., 0, 0]], -1)], -2)
+    inv = adj / det_safe[..., None, None]
+    return jnp.where(ok[..., None, None], inv, jnp.inf)
+
+
+def _trace_inv2(f: Array) -> Array:
+    """trace(F^-1) for symmetric 2x2 F; +inf where singular, with a zero gradient there."""
+    det = f[..., 0, 0] * f[..., 1, 1] - f[..., 0, 1] * f[..., 1, 0]
+    tr = f[..., 0, 0] + f[..., 1, 1]
+    ok = det > 1e-12 * tr ** 2 if f.dtype == jnp.float64 else det > 1e-7 * tr ** 2
+    ok = ok & (tr > 0)
+    return jnp.where(ok, tr / jnp.where(ok, det, 1.0), jnp.inf)
+
+
+# ---------------------------------------------------------------------------------------
+# EQ. 15, THE REFERENCE PATH
+# ---------------------------------------------------------------------------------------
+def response_gradient(scenario: Scenario, point: Array) -> Array:
+    """d gamma / d point for all stations, analytically: [2, L, J, M] complex.
+
+    d gamma_l(j,m)/dp = i gamma_l(j,m) [kappa d_m grad(u_l . e_l) - (w_j / c) e_l],
+    grad(u_l . e_l) = (u_l - (u_l . e_l) e_l) / r_l.
+    """
+    gam = response(scenario, point)  # [L, J, M]
+    r, e = jax.vmap(direction, in_axes=(0, None))(scenario.stations, point)  # [L], [L, 2]
+    r = jnp.maximum(r, MIN_RANGE)
+    axis = jnp.stack([jnp.cos(scenario.array_angles), jnp.sin(scenario.array_angles)], -1)
+    cos_t = jnp.sum(axis * e, -1)
+    grad_cos = (axis - cos_t[:, None] * e) / r[:, None]  # [L, 2]
+    d = jnp.asarray(element_offsets(scenario.n_elements, scenario.carrier_hz), dtype=r.dtype)
+    kappa = wavenumber(scenario.carrier_hz)
+    w = 2 * jnp.pi * scenario.freqs
+    # dphase[c, l, j, m] (real): the derivative of the total phase along coordinate c.
+    dphase = (kappa * grad_cos.T[:, :, None, None] * d[None, None, None, :]
+              - (w[None, None, :, None] / SPEED_OF_LIGHT) * e.T[:, :, None, None])
+    return 1j * gam[None] * dphase
+
+
+@jax.jit
+def crlb(scenario: Scenario) -> Array:
+    """Corrected eq. 15: the CRLB on the emitter position, with explicit projector.  -> [2,2] m^2.
+
+    O((JLM)^2 L) per geometry: the general reference path. Use :func:`crlb_closed_form` or
+    :func:`error_bound` in loops.
+    """
+    L, J, K, M = scenario.n_stations, scenario.n_bins, scenario.n_snapshots, scenario.n_elements
+    s_j = jnp.sum(jnp.abs(scenario.waveform) ** 2, axis=-1)  # [J]
+    gam = response(scenario, scenario.emitter)  # [L, J, M]
+    dgam = response_gradient(scenario, scenario.emitter)  # [2, L, J, M]
+    # W_bar^-1/2 on rows (j, l, m): sqrt(S_j / K) / sigma_l.
+    wis = jnp.sqrt(s_j / K)[:, None, None] / jnp.sqrt(scenario.noise_var)[None, :, None]  # [J, L, 1]
+    eye_l = jnp.eye(L, dtype=gam.dtype)
+    # Gamma H: column l' holds station l' rows only.
+    gam_jlm = jnp.transpose(gam, (1, 0, 2))  # [J, L, M]
+    a_bar = (wis * gam_jlm)[..., None] * eye_l[None, :, None, :]  # [J, L, M, L']
+    a_bar = a_bar.reshape(J * L * M, L)
+    dgam_jlm = jnp.transpose(dgam, (0, 2, 1, 3))  # [2, J, L, M]
+    d_cols = (wis[None] * dgam_jlm)[..., None] * eye_l[None, None, :, None, :]  # [2, J, L, M, L']
+    d_bar = jnp.concatenate([d_cols[0].reshape(J * L * M, L), d_cols[1].reshape(J * L * M, L)], axis=1)
+    zeros = jnp.zeros((L,), scenario.gains.dtype)
+    i2_b = jnp.stack([jnp.concatenate([scenario.gains, zeros]), jnp.concatenate([zeros, scenario.gains])], 1)
+    p_perp = jnp.eye(J * L * M, dtype=a_bar.dtype) - a_bar @ jnp.linalg.pinv(a_bar)
+    omega = p_perp @ d_bar @ i2_b.astype(a_bar.dtype)  # [JLM, 2]
+    info = 2 * K * jnp.real(jnp.conj(omega).T @ omega)
+    return _safe_inv2(info)
+
+
+# ---------------------------------------------------------------------------------------
+# SLEPIAN-BANGS BY AUTODIFF
+# ---------------------------------------------------------------------------------------
+@jax.jit
+def crlb_fim(scenario: Scenario) -> Array:
+    """CRLB from the Slepian–Bangs Fisher information of ``mean_signal``.  -> [2,2] m^2.
+
+    FIM = 2 Re(J^H W^-1 J) over theta = (x, y, Re b_1..L, Im b_1..L), J = d mean / d theta by
+    ``jax.jacfwd``; the position block of FIM^-1 is the inverse Schur complement
+    F_pp - F_pb F_bb^-1 F_bp.
+    """
+    L = scenario.n_stations
+    gains = scenario.gains
+
+    def mean_of(theta):
+        b = theta[2:2 + L] + 1j * theta[2 + L:]
+        sc = scenario.replace(emitter=theta[:2], gains=b.astype(gains.dtype))
+        return mean_signal(sc)
+
+    theta = jnp.concatenate([scenario.emitter, jnp.real(gains), jnp.imag(gains)])
+    jac = jax.jacfwd(mean_of)(theta)  # [L, J, K, M, P]
+    w_inv = (1.0 / scenario.noise_var)[:, None, None, None, None]
+    jac2 = jac.reshape(-1, theta.shape[0])
+    fim = 2 * jnp.real(jnp.conj(jac2).T @ (w_inv * jac).reshape(-1, theta.shape[0]))
+    f_pp, f_pb, f_bb = fim[:2, :2], fim[:2, 2:], fim[2:, 2:]
+    schur = f_pp - f_pb @ jnp.linalg.solve(f_bb, f_pb.T)
+    return _safe_inv2(schur)
+
+
+# ---------------------------------------------------------------------------------------
+# CLOSED FORM, THE FAST PATH
+# ---------------------------------------------------------------------------------------
+def waveform_constants(waveform: Array, freqs: Array):
+    """(S, B2): total energy sum_jk |s|^2 and rms angular bandwidth^2 (rad^2/s^2) of a waveform."""
+    s_j = jnp.sum(jnp.abs(waveform) ** 2, axis=-1)
+    total = jnp.sum(s_j)
+    w = 2 * jnp.pi * (freqs - jnp.mean(freqs))  # pre-centring keeps float32 exact for offset bins
+    w_bar = jnp.sum(s_j * w) / total
+    b2 = jnp.sum(s_j * (w - w_bar) ** 2) / total
+    return total, b2
+
+
+def station_fisher(station: Array, array_angle: Array, gain: Array, noise_var: Array, emitter: Array,
+                   *, energy: Array, bandwidth2: Array, n_elements: int, carrier_hz: float) -> Array:
+    """Fisher information on the emitter position from one station (closed form).  -> [2,2] 1/m^2.
+
+    F = eta [kappa^2 D2 sin^2(gamma) / r^2 e_perp e_perp^T + M B2 / c^2 e e^T],
+    eta = 2 |b|^2 S / sigma^2 (see the module docstring).
+    """
+    r, e = direction(station, emitter)
+    r = jnp.maximum(r, MIN_RANGE)
+    e_perp = jnp.stack([-e[1], e[0]])
+    axis = jnp.stack([jnp.cos(array_angle), jnp.sin(array_angle)])
+    sin_g = jnp.dot(axis, e_perp)
+    d = element_offsets(n_elements, carrier_hz)
+    d2 = float((d ** 2).sum())
+    kappa = wavenumber(carrier_hz)
+    eta = 2 * (jnp.real(gain) ** 2 + jnp.imag(gain) ** 2) * energy / noise_var
+    bearing = kappa ** 2 * d2 * sin_g ** 2 / r ** 2
+    rng = n_elements * bandwidth2 / SPEED_OF_LIGHT ** 2
+    return eta * (bearing * jnp.outer(e_perp, e_perp) + rng * jnp.outer(e, e))
+
+
+@jax.jit
+def fisher_information(scenario: Scenario) -> Array:
+    """Closed-form Fisher information on the emitter position, sum of :func:`station_fisher`.  [2,2]."""
+    energy, b2 = waveform_constants(scenario.waveform, scenario.freqs)
+    fn = lambda st, ang, g, nv: station_fisher(st, ang, g, nv, scenario.emitter, energy=energy,
+                                               bandwidth2=b2, n_elements=scenario.n_elements,
+                                               carrier_hz=scenario.carrier_hz)
+    per_station = jax.vmap(fn)(scenario.stations, scenario.array_angles, scenario.gains, scenario.noise_var)
+    return jnp.sum(per_station, axis=0)
+
+
+@jax.jit
+def crlb_closed_form(scenario: Scenario) -> Array:
+    """CRLB = inverse of :func:`fisher_information`.  -> [2,2] m^2."""
+    return _safe_inv2(fisher_information(scenario))
+
+
+@jax.jit
+def error_bound(scenario: Scenario) -> Array:
+    """Position error bound sqrt(trace CRLB) in metres (an RMSE bound).  -> [].
+
+    Closed form, O(L); differentiable in stations and emitter; +inf (zero gradient) for a
+    geometry without full position information, never NaN.
+
+    Example:
+      >>> world = World.default()
+      >>> error_bound(world.scenario(jnp.array([[1500., 0.], [-750., 1300.], [-750., -1300.]])))
+    """
+    t = _trace_inv2(fisher_information(scenario))
+    finite = jnp.isfinite(t)
+    return jnp.where(finite, jnp.sqrt(jnp.where(finite, t, 1.0)), jnp.inf)
+
+
+__all__ = ["crlb", "crlb_fim", "crlb_closed_form", "fisher_information", "station_fisher",
+           "error_bound", "waveform_constants", "response_gradient", "safe_norm", "MIN_RANGE"]

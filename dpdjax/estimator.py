@@ -1,0 +1,198 @@
+"""Direct position determination (DPD): the corrected eq. 12-14 estimator and its RMSE (eq. 28).
+
+With S_j = sum_k |s(j,k)|^2, the least-squares estimate of b_l g_l(j) (eq. 12, corrected) is
+
+    u_l(j) = sum_k conj(s(j,k)) z_l(j,k) / S_j                                   [L, J, M]
+
+and the maximum-likelihood position, with the unknown gains b_l concentrated out, maximises
+
+    C(p) = sum_l sigma_l^-2 | sum_j S_j exp(+i w_j tau_l(p)) a_l(p)^H u_l(j) |^2   (eq. 14).
+
+:func:`estimate` searches C on a coarse grid over the bounds, then refines the best cell with
+trust-region Newton steps on log C (its Hessian is cheap: p is 2-D), which reaches sub-grid,
+CRLB-level accuracy. Everything is jittable and vmappable over realisations.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Tuple
+
+import jax
+import jax.numpy as jnp
+
+from dpdjax.physics import SPEED_OF_LIGHT, Scenario, element_offsets, synthesize, wavenumber
+
+Array = jax.Array
+Bounds = Tuple[Tuple[float, float], Tuple[float, float]]
+
+DEFAULT_RESOLUTION = 100.0  # m; a quarter of the default range mainlobe c / (J df) = 468 m
+DEFAULT_N_REFINE = 10
+
+
+def dpd_statistic(z: Array, scenario: Scenario) -> Array:
+    """u_l(j) = sum_k conj(s(j,k)) z_l(j,k) / S_j (corrected eq. 12).  z [L,J,K,M] -> [L,J,M]."""
+    s = scenario.waveform
+    energy = jnp.sum(jnp.abs(s) ** 2, axis=-1)  # S_j [J]
+    return jnp.einsum("jk,ljkm->ljm", jnp.conj(s), z) / energy[None, :, None]
+
+
+def _weighted_statistic(u: Array, scenario: Scenario) -> Array:
+    """S_j u_l(j) / sigma_l: the data term of eq. 14 with the noise weights folded in.  [L,J,M]."""
+    energy = jnp.sum(jnp.abs(scenario.waveform) ** 2, axis=-1)
+    return u * energy[None, :, None] / jnp.sqrt(scenario.noise_var)[:, None, None]
+
+
+def cost_from_statistic(u: Array, scenario: Scenario, points: Array) -> Array:
+    """Eq. 14 cost C(p) for a precomputed statistic u [L,J,M] at points [G,2] -> [G]."""
+    y = _weighted_statistic(u, scenario)
+    return _cost_weighted(y, scenario, points)
+
+
+def _cost_weighted(y: Array, scenario: Scenario, points: Array) -> Array:
+    diff = points[:, None, :] - scenario.stations[None, :, :]  # [G, L, 2]
+    sq = jnp.sum(diff * diff, axis=-1)
+    r = jnp.sqrt(jnp.where(sq > 0, sq, 1.0))
+    r = jnp.where(sq > 0, r, 0.0)
+    r_div = jnp.where(sq > 0, r, 1.0)
+    axis = jnp.stack([jnp.cos(scenario.array_angles), jnp.sin(scenario.array_angles)], -1)  # [L, 2]
+    cos_theta = jnp.where(sq > 0, jnp.sum(diff * axis[None], -1) / r_div, 0.0)  # [G, L]
+    d = jnp.asarray(element_offsets(scenario.n_elements, scenario.carrier_hz), dtype=r.dtype)
+    kappa = wavenumber(scenario.carrier_hz)
+    steer_conj = jnp.exp(-1j * kappa * cos_theta[..., None] * d)  # conj(a_l(p)) [G, L, M]
+    delay = r / SPEED_OF_LIGHT
+    phase = jnp.exp(1j * 2 * jnp.pi * delay[..., None] * scenario.freqs)  # exp(+i w_j tau) [G, L, J]
+    t = jnp.einsum("glm,ljm->glj", steer_conj, y)
+    beam = jnp.sum(phase * t, axis=-1)  # [G, L]
+    return jnp.sum(jnp.real(beam) ** 2 + jnp.imag(beam) ** 2, axis=-1)
+
+
+def dpd_cost(z: Array, scenario: Scenario, points: Array) -> Array:
+    """The corrected eq. 14 DPD cost at ``points``.
+
+    Uses the scenario's stations, array axes, freqs, waveform, noise_var and array constants;
+    never ``emitter`` or ``gains`` (the unknowns).
+
+    Args:
+      z: [L, J, K, M] complex observations.
+      scenario: the known geometry and waveform.
+      points: [G, 2] m, candidate emitter positions.
+    Returns:
+      [G] cost, maximal at the ML position estimate.
+    """
+    return cost_from_statistic(dpd_statistic(z, scenario), scenario, points)
+
+
+def grid_points(bounds: Bounds, resolution: float = DEFAULT_RESOLUTION) -> Tuple[Array, Tuple[int, int]]:
+    """Regular grid covering ``bounds`` with spacing <= ``resolution``: ([G,2] m, (nx, ny))."""
+    (x0, x1), (y0, y1) = bounds
+    if not (x1 > x0 and y1 > y0):
+        raise ValueError(f"bounds: need xmin < xmax and ymin < ymax, got {bounds}")
+    if not resolution > 0:
+        raise ValueError(f"resolution: must be > 0 m, got {resolution}")
+    nx = int(math.ceil((x1 - x0) / resolution - 1e-9)) + 1
+    ny = int(math.ceil((y1 - y0) / resolution - 1e-9)) + 1
+    gx, gy = jnp.meshgrid(jnp.linspace(x0, x1, nx), jnp.linspace(y0, y1, ny), indexing="ij")
+    return jnp.stack([gx.ravel(), gy.ravel()], -1), (nx, ny)
+
+
+def refine(u: Array, scenario: Scenario, p0: Array, *, radius: float = DEFAULT_RESOLUTION,
+           n_iter: int = DEFAULT_N_REFINE, bounds: Bounds | None = None) -> Array:
+    """Local maximisation of eq. 14 from ``p0`` [2] m by trust-region Newton steps on log C.
+
+    Each step is the Newton step when the Hessian of -log C is positive definite, a gradient
+    step otherwise, clipped to the trust radius; a step is kept only if it increases C (the
+    radius then doubles, else it shrinks by 4). Used after the grid search and, warm-started,
+    by the environment to track the emitter step by step.
+    """
+    y = _weighted_statistic(u, scenario)
+    neg_log = lambda p: -jnp.log(_cost_weighted(y, scenario, p[None])[0] + jnp.finfo(p.dtype).tiny)
+    grad_hess = jax.value_and_grad(neg_log)
+    hess = jax.hessian(neg_log)
+    radius = jnp.asarray(radius, p0.dtype)
+
+    def body(_, carry):
+        p, fp, rad = carry
+        _, g = grad_hess(p)
+        h = hess(p)
+        det = h[0, 0] * h[1, 1] - h[0, 1] * h[1, 0]
+        pd = (h[0, 0] > 0) & (det > 0)
+        det_safe = jnp.where(pd, det, 1.0)
+        newton = -jnp.array([h[1, 1] * g[0] - h[0, 1] * g[1], h[0, 0] * g[1] - h[1, 0] * g[0]]) / det_safe
+        gnorm = jnp.sqrt(jnp.sum(g * g)) + jnp.finfo(p.dtype).tiny
+        step = jnp.where(pd, newton, -g / gnorm * rad)
+        snorm = jnp.sqrt(jnp.sum(step * step)) + jnp.finfo(p.dtype).tiny
+        step = step * jnp.minimum(1.0, rad / snorm)
+        p_new = p + step
+        if bounds is not None:
+            p_new = jnp.clip(p_new, jnp.array([bounds[0][0], bounds[1][0]]), jnp.array([bounds[0][1], bounds[1][1]]))
+        f_new = neg_log(p_new)
+        accept = f_new <= fp
+        p = jnp.where(accept, p_new, p)
+        fp = jnp.where(accept, f_new, fp)
+        rad = jnp.where(accept, jnp.minimum(2 * rad, 4 * radius), rad / 4)
+        return p, fp, rad
+
+    p, _, _ = jax.lax.fori_loop(0, n_iter, body, (p0, neg_log(p0), radius))
+    return p
+
+
+@functools.partial(jax.jit, static_argnames=("bounds", "resolution", "n_refine"))
+def estimate(z: Array, scenario: Scenario, *, bounds: Bounds,
+             resolution: float = DEFAULT_RESOLUTION, n_refine: int = DEFAULT_N_REFINE) -> Array:
+    """DPD position estimate (eq. 14): coarse grid over ``bounds``, then Newton refinement.
+
+    Args:
+      z: [L, J, K, M] complex observations.
+      scenario: known geometry and waveform (``emitter`` and ``gains`` are not used).
+      bounds: static ((xmin, xmax), (ymin, ymax)) m, the search region.
+      resolution: static grid spacing, m. Must resolve the cost's mainlobe (about
+        c / (J df) wide in range); the default 100 m suits the default 640 kHz band.
+      n_refine: static number of trust-region Newton steps.
+    Returns:
+      [2] m, the estimate.
+
+    Example:
+      >>> world = World.default()
+      >>> sc = world.scenario(jnp.array([[2e3, 0.], [0., 2e3], [-2e3, -5e2]]))
+      >>> p = estimate(mean_signal(sc), sc, bounds=((-5e3, 5e3), (-5e3, 5e3)))
+    """
+    u = dpd_statistic(z, scenario)
+    return estimate_from_statistic(u, scenario, bounds=bounds, resolution=resolution, n_refine=n_refine)
+
+
+def estimate_from_statistic(u: Array, scenario: Scenario, *, bounds: Bounds,
+                            resolution: float = DEFAULT_RESOLUTION,
+                            n_refine: int = DEFAULT_N_REFINE) -> Array:
+    """:func:`estimate` from the statistic u [L,J,M] (see :func:`dpd_statistic`).  -> [2] m."""
+    pts, _ = grid_points(bounds, resolution)
+    pts = pts.astype(jnp.real(u).dtype)
+    cost = cost_from_statistic(u, scenario, pts)
+    p0 = pts[jnp.argmax(cost)]
+    return refine(u, scenario, p0, radius=resolution, n_iter=n_refine, bounds=bounds)
+
+
+@functools.partial(jax.jit, static_argnames=("n", "bounds", "resolution", "n_refine", "batch_size"))
+def rmse(key: Array, scenario: Scenario, n: int, *, bounds: Bounds,
+         resolution: float = DEFAULT_RESOLUTION, n_refine: int = DEFAULT_N_REFINE,
+         batch_size: int = 64) -> Array:
+    """Monte-Carlo RMSE of :func:`estimate` over ``n`` noise realisations (eq. 28).  -> [] m.
+
+    RMSE = sqrt(1/n sum_k ||p_hat_k - p||^2). Realisations run vmapped in batches of
+    ``batch_size`` (bounding memory: the grid search holds [G, L, J] per realisation).
+    """
+    return jnp.sqrt(jnp.mean(squared_errors(key, scenario, n, bounds=bounds, resolution=resolution,
+                                            n_refine=n_refine, batch_size=batch_size)))
+
+
+def squared_errors(key: Array, scenario: Scenario, n: int, *, bounds: Bounds,
+                   resolution: float = DEFAULT_RESOLUTION, n_refine: int = DEFAULT_N_REFINE,
+                   batch_size: int = 64) -> Array:
+    """||p_hat_k - p||^2 for ``n`` independent realisations.  -> [n] m^2."""
+    def one(k):
+        p_hat = estimate_from_statistic(dpd_statistic(synthesize(k, scenario), scenario), scenario,
+                                        bounds=bounds, resolution=resolution, n_refine=n_refine)
+        return jnp.sum((p_hat - scenario.emitter) ** 2)
+
+    return jax.lax.map(one, jax.random.split(key, n), batch_size=min(batch_size, n))

@@ -1,0 +1,513 @@
+"""Signal model of a multi-station passive location system, and the world it lives in.
+
+Notation follows DESIGN.md section 1 and the paper's eqs. 1-11 (one emitter). For stations
+l = 1..L with array centroid p_l and ULA axis angle psi_l, frequency bins j and time sections k:
+
+    z_l(j,k) = b_l a_l(p) exp(-i w_j tau_l(p)) s(j,k) + n_l(j,k)          in C^M
+    n_l ~ CN(0, sigma_l^2 I_M), independent over (l, j, k)
+    tau_l(p) = ||p - p_l|| / c,     w_j = 2 pi freqs[j]
+    a_l(p)[m] = exp(i kappa d_m (u_l . e_l(p))),   u_l = (cos psi_l, sin psi_l)
+    e_l(p) = (p - p_l) / ||p - p_l||   (unit vector from the station to the emitter)
+    d_m = (m - (M-1)/2) lambda_c / 2,  kappa = 2 pi / lambda_c
+
+Everything here is a pure function of explicit inputs, written for the smallest unit and
+lifted with ``jax.vmap``. Coordinates are metres in a frame centred on the map, which keeps
+float32 accurate (positions are O(1e4) m, never O(1e7)).
+
+The world (paper section 4.1) is :class:`World`: a square map with an emitter, a forbidden
+disc around it, free-space path loss, and a smooth low-SNR noise field made of anisotropic
+bumps in dB.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Tuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+Array = jax.Array
+
+SPEED_OF_LIGHT = 299_792_458.0  # m/s
+
+# ---------------------------------------------------------------------------------------
+# DEFAULTS
+# ---------------------------------------------------------------------------------------
+# Carrier 300 MHz: lambda_c ~ 1 m, so a 4-element half-wavelength ULA has a 1.5 m aperture,
+# the size of a vehicle-mounted direction finder.
+DEFAULT_CARRIER_HZ = 300e6
+DEFAULT_N_ELEMENTS = 4
+# Bin spacing and count. With a known transmit time the model carries absolute delay, and
+# sum_j exp(i w_j tau) is periodic in tau with period 1/df. The map's diagonal is
+# 10 km * sqrt(2) = 14.14 km, so every delay difference on the map must stay below 1/df:
+# df < c / 14.14 km = 21.2 kHz. df = 20 kHz gives an unambiguous range of c/df = 14.99 km,
+# so the eq. 14 search over the whole map has a single delay period. J = 32 bins give a
+# 640 kHz bandwidth: a range mainlobe of c/(J df) = 468 m, comparable at ~1 km range to the
+# bearing resolution of the aperture, so neither TOA nor AOA information dominates and the
+# geometry problem is genuinely two-dimensional.
+DEFAULT_BIN_SPACING_HZ = 20e3
+DEFAULT_N_BINS = 32
+DEFAULT_N_SNAPSHOTS = 8
+# SNR per element per bin (|b|^2 |s|^2 / sigma^2) at 1 km in a clear region. The coherent
+# gain J*K*M = 1024 (30 dB) puts the integrated SNR at ~40 dB at 1 km and ~23 dB at 7 km
+# (path loss), and ~3 dB deep inside a +20 dB low-SNR region at 7 km, where DPD leaves its
+# asymptotic regime, as it should.
+DEFAULT_SNR_DB = 10.0
+DEFAULT_REF_DISTANCE = 1000.0  # m
+
+
+def centred_freqs(n_bins: int = DEFAULT_N_BINS, spacing_hz: float = DEFAULT_BIN_SPACING_HZ) -> Array:
+    """Baseband bin frequencies centred on zero: f_j = (j - (J-1)/2) df.  [J] Hz.
+
+    Centred baseband keeps the phases w_j tau small, which is what keeps float32 accurate.
+    """
+    return (jnp.arange(n_bins) - (n_bins - 1) / 2.0) * spacing_hz
+
+
+def unit_waveform(key: Array, n_bins: int = DEFAULT_N_BINS, n_snapshots: int = DEFAULT_N_SNAPSHOTS) -> Array:
+    """A known unit-modulus random-phase waveform s(j,k) (e.g. OFDM symbols).  [J,K] complex."""
+    phase = jax.random.uniform(key, (n_bins, n_snapshots), minval=-jnp.pi, maxval=jnp.pi)
+    return jnp.exp(1j * phase)
+
+
+# ---------------------------------------------------------------------------------------
+# SAFE GEOMETRY
+# ---------------------------------------------------------------------------------------
+def safe_norm(v: Array, axis: int = -1, min_norm: float = 0.0) -> Array:
+    """Euclidean norm whose gradient stays finite at v = 0 (double-where guard).
+
+    Returns max(||v||, min_norm); at v = 0 the gradient is zero instead of NaN.
+    """
+    sq = jnp.sum(v * v, axis=axis)
+    positive = sq > 0
+    norm = jnp.sqrt(jnp.where(positive, sq, 1.0))
+    return jnp.maximum(jnp.where(positive, norm, 0.0), min_norm)
+
+
+def direction(origin: Array, target: Array) -> Tuple[Array, Array]:
+    """Range and unit vector from ``origin`` [2] to ``target`` [2] (m, unitless).
+
+    At coincident points the direction defaults to +x and the range is 0; gradients stay finite.
+    """
+    diff = target - origin
+    r = safe_norm(diff)
+    r_div = jnp.where(r > 0, r, 1.0)
+    e = jnp.where(r > 0, diff / r_div, jnp.array([1.0, 0.0], dtype=diff.dtype))
+    return r, e
+
+
+def element_offsets(n_elements: int, carrier_hz: float) -> np.ndarray:
+    """d_m = (m - (M-1)/2) lambda_c / 2: centred half-wavelength ULA element offsets.  [M] m."""
+    lam = SPEED_OF_LIGHT / carrier_hz
+    return (np.arange(n_elements) - (n_elements - 1) / 2.0) * lam / 2.0
+
+
+def wavenumber(carrier_hz: float) -> float:
+    """kappa = 2 pi / lambda_c.  rad/m."""
+    return 2.0 * math.pi * carrier_hz / SPEED_OF_LIGHT
+
+
+def station_response(station: Array, array_angle: Array, point: Array, freqs: Array, *,
+                     n_elements: int, carrier_hz: float) -> Array:
+    """Noise-free array-and-delay response of one station to a source at ``point``.
+
+    gamma[j, m] = a(point)[m] exp(-i w_j tau(point)), the station's block of the paper's
+    Gamma(j) (eq. 8).
+
+    Args:
+      station: [2] m, array centroid p_l.
+      array_angle: [] rad, ULA axis psi_l.
+      point: [2] m, source position p.
+      freqs: [J] Hz, baseband bin frequencies.
+    Returns:
+      [J, M] complex.
+    """
+    r, e = direction(station, point)
+    axis = jnp.stack([jnp.cos(array_angle), jnp.sin(array_angle)])
+    cos_theta = jnp.dot(axis, e)
+    d = jnp.asarray(element_offsets(n_elements, carrier_hz), dtype=r.dtype)
+    steer = jnp.exp(1j * wavenumber(carrier_hz) * d * cos_theta)  # [M]
+    delay = r / SPEED_OF_LIGHT
+    phase = jnp.exp(-1j * 2.0 * jnp.pi * freqs * delay)  # [J]
+    return phase[:, None] * steer[None, :]
+
+
+# ---------------------------------------------------------------------------------------
+# SCENARIO
+# ---------------------------------------------------------------------------------------
+@struct.dataclass
+class Scenario:
+    """One geometry and everything the signal model needs (DESIGN.md section 1).
+
+    Attributes:
+      stations: [L, 2] m, array centroids p_l.
+      array_angles: [L] rad, each ULA's axis angle psi_l (from +x, counter-clockwise).
+      emitter: [2] m, true transmitter position p.
+      freqs: [J] Hz, baseband bin frequencies (w_j = 2 pi freqs[j]).
+      waveform: [J, K] complex, the known s(j,k) (includes the transmit-time phase).
+      gains: [L] complex, channel gains b_l (unknown to the estimator).
+      noise_var: [L], per-element noise variance sigma_l^2 (same units as |b s|^2).
+      carrier_hz: static float, carrier frequency (sets lambda_c and the ULA spacing).
+      n_elements: static int, M.
+    """
+
+    stations: Array
+    array_angles: Array
+    emitter: Array
+    freqs: Array
+    waveform: Array
+    gains: Array
+    noise_var: Array
+    carrier_hz: float = struct.field(pytree_node=False, default=DEFAULT_CARRIER_HZ)
+    n_elements: int = struct.field(pytree_node=False, default=DEFAULT_N_ELEMENTS)
+
+    @property
+    def n_stations(self) -> int:
+        return self.stations.shape[-2]
+
+    @property
+    def n_bins(self) -> int:
+        return self.freqs.shape[-1]
+
+    @property
+    def n_snapshots(self) -> int:
+        return self.waveform.shape[-1]
+
+    def validate(self) -> "Scenario":
+        """Check shapes and values (concrete arrays only); raise ValueError naming the field."""
+        _check(self.n_elements >= 1 and int(self.n_elements) == self.n_elements,
+               "n_elements", f"must be an integer >= 1, got {self.n_elements}")
+        _check(np.isfinite(self.carrier_hz) and self.carrier_hz > 0,
+               "carrier_hz", f"must be finite and > 0, got {self.carrier_hz}")
+        st = np.asarray(self.stations)
+        _check(st.ndim == 2 and st.shape[1] == 2 and st.shape[0] >= 1,
+               "stations", f"must have shape [L, 2] with L >= 1, got {st.shape}")
+        L = st.shape[0]
+        _shape(self.array_angles, (L,), "array_angles")
+        _shape(self.emitter, (2,), "emitter")
+        fr = np.asarray(self.freqs)
+        _check(fr.ndim == 1 and fr.shape[0] >= 1, "freqs", f"must have shape [J] with J >= 1, got {fr.shape}")
+        wf = np.asarray(self.waveform)
+        _check(wf.ndim == 2 and wf.shape[0] == fr.shape[0] and wf.shape[1] >= 1,
+               "waveform", f"must have shape [J={fr.shape[0]}, K>=1], got {wf.shape}")
+        _check(np.all(np.sum(np.abs(wf) ** 2, axis=1) > 0), "waveform",
+               "every bin must carry energy (sum_k |s(j,k)|^2 > 0)")
+        _shape(self.gains, (L,), "gains")
+        _shape(self.noise_var, (L,), "noise_var")
+        _check(np.all(np.asarray(self.noise_var) > 0), "noise_var", "must be > 0 for every station")
+        for name in ("stations", "emitter", "array_angles", "freqs", "waveform", "gains", "noise_var"):
+            _check(np.all(np.isfinite(np.asarray(getattr(self, name)))), name, "must be finite")
+        return self
+
+
+def _check(ok: bool, field: str, msg: str) -> None:
+    if not bool(ok):
+        raise ValueError(f"{field}: {msg}")
+
+
+def _shape(x, shape, field: str) -> None:
+    got = np.shape(x)
+    _check(tuple(got) == tuple(shape), field, f"must have shape {list(shape)}, got {list(got)}")
+
+
+def make_scenario(*, stations, emitter, array_angles=None, freqs=None, waveform=None, gains=None,
+                  noise_var=None, carrier_hz: float = DEFAULT_CARRIER_HZ,
+                  n_elements: int = DEFAULT_N_ELEMENTS, key=None) -> Scenario:
+    """Build and validate a :class:`Scenario`, filling unspecified fields with defaults.
+
+    Defaults: arrays broadside to the emitter, the default centred bins, a unit-modulus
+    waveform from ``key`` (or key 0), unit gains and unit noise (0 dB per element per bin).
+    """
+    stations = jnp.asarray(stations)
+    emitter = jnp.asarray(emitter)
+    if stations.ndim != 2 or stations.shape[-1] != 2:
+        raise ValueError(f"stations: must have shape [L, 2], got {list(stations.shape)}")
+    L = stations.shape[0]
+    if array_angles is None:
+        array_angles = broadside_angles(stations, emitter)
+    freqs = centred_freqs() if freqs is None else jnp.asarray(freqs)
+    if waveform is None:
+        waveform = unit_waveform(jax.random.PRNGKey(0) if key is None else key, freqs.shape[0])
+    gains = jnp.ones((L,), jnp.complex64) if gains is None else jnp.asarray(gains)
+    noise_var = jnp.ones((L,)) if noise_var is None else jnp.asarray(noise_var)
+    sc = Scenario(stations=stations, array_angles=jnp.asarray(array_angles), emitter=emitter,
+                  freqs=freqs, waveform=jnp.asarray(waveform), gains=gains, noise_var=noise_var,
+                  carrier_hz=float(carrier_hz), n_elements=int(n_elements))
+    return sc.validate()
+
+
+def broadside_angles(stations: Array, target: Array) -> Array:
+    """Array axes perpendicular to the line from each station to ``target``.  [L] rad.
+
+    A ULA is most accurate at broadside; this is the orientation rule :class:`World` uses,
+    with the map centre (the surveyed area, not the unknown emitter) as the target.
+    """
+    diff = target - stations
+    at_target = jnp.sum(diff * diff, axis=-1) == 0
+    x = jnp.where(at_target, 1.0, diff[..., 0])  # double-where: atan2(0, 0) has a NaN gradient
+    y = jnp.where(at_target, 0.0, diff[..., 1])
+    return jnp.arctan2(y, x) + jnp.pi / 2
+
+
+def response(scenario: Scenario, point: Array) -> Array:
+    """Gamma for all stations at ``point``: [L, J, M] complex (eq. 8 without the gains)."""
+    fn = lambda st, ang: station_response(st, ang, point, scenario.freqs,
+                                          n_elements=scenario.n_elements,
+                                          carrier_hz=scenario.carrier_hz)
+    return jax.vmap(fn)(scenario.stations, scenario.array_angles)
+
+
+def mean_signal(scenario: Scenario) -> Array:
+    """Noise-free observations b_l a_l exp(-i w_j tau_l) s(j,k) (eq. 2).  [L, J, K, M] complex."""
+    gam = response(scenario, scenario.emitter)  # [L, J, M]
+    return scenario.gains[:, None, None, None] * gam[:, :, None, :] * scenario.waveform[None, :, :, None]
+
+
+def synthesize(key: Array, scenario: Scenario) -> Array:
+    """Noisy observations z_l(j,k) = mean + CN(0, sigma_l^2 I_M) (eqs. 2, 9, 10).  [L, J, K, M]."""
+    mu = mean_signal(scenario)
+    kr, ki = jax.random.split(key)
+    real_dtype = jnp.real(mu).dtype
+    scale = jnp.sqrt(scenario.noise_var / 2.0)[:, None, None, None].astype(real_dtype)
+    noise = scale * (jax.random.normal(kr, mu.shape, real_dtype) + 1j * jax.random.normal(ki, mu.shape, real_dtype))
+    return mu + noise
+
+
+# ---------------------------------------------------------------------------------------
+# WORLD
+# ---------------------------------------------------------------------------------------
+# The default low-SNR regions, each a cluster of anisotropic Gaussian bumps in dB, given in
+# polar form around the emitter: (range m, bearing deg, radial std m, tangential std m, peak dB).
+# Three clusters cut the ring of best positions just outside the 1 km forbidden disc (at
+# bearings ~25, ~150 and ~265 deg), each blocking ~50 deg of it, so an optimiser blind to them
+# can put a station in one (paper Fig. 7); the gaps between them (~85, ~205, ~325 deg) admit a
+# near-ideal 120-degree geometry. Two more clusters sit on the approach from the map's edge.
+_DEFAULT_REGIONS_POLAR = (
+    (1400.0, 25.0, 450.0, 330.0, 20.0),  # cluster A
+    (1900.0, 42.0, 300.0, 250.0, 14.0),
+    (1350.0, 150.0, 420.0, 300.0, 20.0),  # cluster B
+    (1550.0, 128.0, 280.0, 220.0, 13.0),
+    (1450.0, 265.0, 500.0, 350.0, 20.0),  # cluster C
+    (1150.0, 287.0, 250.0, 200.0, 12.0),
+    (4100.0, -40.0, 900.0, 450.0, 18.0),  # on the approach
+    (4500.0, 132.0, 800.0, 500.0, 18.0),
+)
+
+
+def _polar_regions(rows):
+    """(range, bearing deg, radial std, tangential std, peak) -> (cx, cy, std1, std2, angle deg, peak)."""
+    out = []
+    for r, b, sr, st, db in rows:
+        t = math.radians(b)
+        out.append((r * math.cos(t), r * math.sin(t), sr, st, b, db))
+    return tuple(out)
+
+
+_DEFAULT_REGIONS = _polar_regions(_DEFAULT_REGIONS_POLAR)
+
+
+@struct.dataclass
+class World:
+    """The paper's map (section 4.1; DESIGN.md section 4).  A pytree: vmappable over worlds.
+
+    A square map [-extent/2, extent/2]^2 m, an isotropic emitter, a forbidden disc around it,
+    free-space path loss |b| ~ lambda_c / (4 pi d), and spatially white noise whose level in
+    dB is a smooth sum of anisotropic Gaussian bumps (the low-SNR regions):
+
+        noise_var(p) = 10^(field_db(p) / 10),
+        field_db(p) = sum_r peak_r exp(-1/2 (p - c_r)^T Sigma_r^-1 (p - c_r)).
+
+    The SNR per element per bin at distance d in a clear region is
+    snr_db - 20 log10(d / ref_distance).
+
+    Attributes:
+      emitter: [2] m.
+      region_centres: [R, 2] m; region_scales: [R, 2] m (stds along the principal axes);
+      region_angles: [R] rad (principal axis); region_db: [R] dB (peak noise rise, >= 0).
+      freqs: [J] Hz; waveform: [J, K] complex (see :class:`Scenario`).
+      snr_db: [] dB, SNR per element per bin at ``ref_distance`` in a clear region.
+      extent, forbidden_radius, ref_distance: static floats, m.
+      carrier_hz: static float; n_elements: static int.
+
+    Example:
+      >>> world = World.default()
+      >>> sc = world.scenario(jnp.array([[2000., 0.], [0., 2000.], [-2000., -500.]]))
+      >>> sc.stations.shape
+      (3, 2)
+    """
+
+    emitter: Array
+    region_centres: Array
+    region_scales: Array
+    region_angles: Array
+    region_db: Array
+    freqs: Array
+    waveform: Array
+    snr_db: Array
+    extent: float = struct.field(pytree_node=False, default=10_000.0)
+    forbidden_radius: float = struct.field(pytree_node=False, default=1_000.0)
+    ref_distance: float = struct.field(pytree_node=False, default=DEFAULT_REF_DISTANCE)
+    carrier_hz: float = struct.field(pytree_node=False, default=DEFAULT_CARRIER_HZ)
+    n_elements: int = struct.field(pytree_node=False, default=DEFAULT_N_ELEMENTS)
+
+    # -- construction ------------------------------------------------------------------
+    @classmethod
+    def create(cls, *, emitter=(0.0, 0.0), regions=_DEFAULT_REGIONS, extent: float = 10_000.0,
+               forbidden_radius: float = 1_000.0, n_bins: int = DEFAULT_N_BINS,
+               bin_spacing_hz: float = DEFAULT_BIN_SPACING_HZ, n_snapshots: int = DEFAULT_N_SNAPSHOTS,
+               snr_db: float = DEFAULT_SNR_DB, carrier_hz: float = DEFAULT_CARRIER_HZ,
+               n_elements: int = DEFAULT_N_ELEMENTS, ref_distance: float = DEFAULT_REF_DISTANCE,
+               waveform_seed: int = 0) -> "World":
+        """Build a validated world. ``regions`` rows: (cx, cy, std1, std2, angle_deg, peak_db)."""
+        _check(np.isfinite(extent) and extent > 0, "extent", f"must be finite and > 0 m, got {extent}")
+        _check(np.isfinite(forbidden_radius) and 0 <= forbidden_radius < extent / 2, "forbidden_radius",
+               f"must be in [0, extent/2 = {extent / 2}) m, got {forbidden_radius}")
+        _check(int(n_bins) == n_bins and n_bins >= 1, "n_bins", f"must be an integer >= 1, got {n_bins}")
+        _check(int(n_snapshots) == n_snapshots and n_snapshots >= 1, "n_snapshots",
+               f"must be an integer >= 1, got {n_snapshots}")
+        _check(int(n_elements) == n_elements and n_elements >= 1, "n_elements",
+               f"must be an integer >= 1, got {n_elements}")
+        _check(np.isfinite(bin_spacing_hz) and bin_spacing_hz > 0, "bin_spacing_hz",
+               f"must be finite and > 0 Hz, got {bin_spacing_hz}")
+        _check(np.isfinite(carrier_hz) and carrier_hz > 0, "carrier_hz", f"must be finite and > 0 Hz, got {carrier_hz}")
+        _check(np.isfinite(snr_db), "snr_db", f"must be finite, got {snr_db}")
+        _check(np.isfinite(ref_distance) and ref_distance > 0, "ref_distance",
+               f"must be finite and > 0 m, got {ref_distance}")
+        em = np.asarray(emitter, dtype=float)
+        _check(em.shape == (2,) and np.all(np.isfinite(em)), "emitter", f"must be a finite [2] position, got {em}")
+        _check(np.all(np.abs(em) <= extent / 2), "emitter", f"must lie inside the map |x|,|y| <= {extent / 2} m")
+        reg = np.asarray(regions, dtype=float).reshape(-1, 6)
+        _check(np.all(np.isfinite(reg)), "regions", "must be finite")
+        _check(np.all(reg[:, 2:4] > 0), "regions", "stds (columns 2, 3) must be > 0 m")
+        _check(np.all(reg[:, 5] >= 0), "regions", "peak dB (column 5) must be >= 0")
+        wf = unit_waveform(jax.random.PRNGKey(waveform_seed), int(n_bins), int(n_snapshots))
+        return cls(emitter=jnp.asarray(em), region_centres=jnp.asarray(reg[:, 0:2]),
+                   region_scales=jnp.asarray(reg[:, 2:4]), region_angles=jnp.asarray(np.deg2rad(reg[:, 4])),
+                   region_db=jnp.asarray(reg[:, 5]), freqs=centred_freqs(int(n_bins), bin_spacing_hz),
+                   waveform=wf, snr_db=jnp.asarray(float(snr_db)), extent=float(extent),
+                   forbidden_radius=float(forbidden_radius), ref_distance=float(ref_distance),
+                   carrier_hz=float(carrier_hz), n_elements=int(n_elements))
+
+    @classmethod
+    def default(cls) -> "World":
+        """The paper's environment: 10 km square, emitter at the centre, 1 km forbidden disc."""
+        return cls.create()
+
+    @classmethod
+    def free_space(cls, **kwargs) -> "World":
+        """The default world without low-SNR regions (pure free-space path loss)."""
+        return cls.create(**kwargs).empirical()
+
+    @classmethod
+    def random(cls, key: Array, *, n_regions: int = 8, random_emitter: bool = False,
+               base: "World | None" = None) -> "World":
+        """A random map: ``n_regions`` bumps with random centres, shapes and depths.
+
+        Jittable and vmappable over ``key`` (shapes depend only on ``n_regions``), so a batch
+        of worlds is ``jax.vmap(lambda k: World.random(k))(keys)``. Bump centres lie at a
+        uniform bearing and a uniform distance in [1.2 forbidden_radius, 0.45 extent] from
+        the emitter; stds 250-900 m; peaks 10-22 dB. With ``random_emitter`` the emitter is
+        uniform in the central half of the map.
+        """
+        base = cls.default() if base is None else base
+        k_em, k_r, k_th, k_s, k_a, k_db = jax.random.split(key, 6)
+        half = base.extent / 2
+        r_min = 1.2 * base.forbidden_radius
+        radius = jax.random.uniform(k_r, (n_regions,), minval=r_min, maxval=0.9 * half)
+        theta = jax.random.uniform(k_th, (n_regions,), minval=-jnp.pi, maxval=jnp.pi)
+        if random_emitter:
+            emitter = jax.random.uniform(k_em, (2,), minval=-half / 2, maxval=half / 2)
+        else:
+            emitter = base.emitter
+        centres = emitter + radius[:, None] * jnp.stack([jnp.cos(theta), jnp.sin(theta)], -1)
+        return base.replace(
+            emitter=emitter,
+            region_centres=centres,
+            region_scales=jax.random.uniform(k_s, (n_regions, 2), minval=250.0, maxval=900.0),
+            region_angles=jax.random.uniform(k_a, (n_regions,), minval=0.0, maxval=jnp.pi),
+            region_db=jax.random.uniform(k_db, (n_regions,), minval=10.0, maxval=22.0),
+        )
+
+    def empirical(self) -> "World":
+        """The same world without the low-SNR regions: what GA/PSO optimise on (paper Fig. 7)."""
+        return self.replace(region_db=jnp.zeros_like(self.region_db))
+
+    # -- fields ------------------------------------------------------------------------
+    @property
+    def half_extent(self) -> float:
+        return self.extent / 2
+
+    @property
+    def wavelength(self) -> float:
+        return SPEED_OF_LIGHT / self.carrier_hz
+
+    def noise_db(self, points: Array) -> Array:
+        """Noise rise over the floor, dB.  points [..., 2] m -> [...]."""
+        rel = points[..., None, :] - self.region_centres  # [..., R, 2]
+        c, s = jnp.cos(self.region_angles), jnp.sin(self.region_angles)
+        u = rel[..., 0] * c + rel[..., 1] * s
+        v = -rel[..., 0] * s + rel[..., 1] * c
+        q = (u / self.region_scales[:, 0]) ** 2 + (v / self.region_scales[:, 1]) ** 2
+        return jnp.sum(self.region_db * jnp.exp(-0.5 * q), axis=-1)
+
+    def noise_var(self, points: Array) -> Array:
+        """Per-element noise variance sigma^2 at ``points`` [..., 2] -> [...] (floor = 1)."""
+        return 10.0 ** (self.noise_db(points) / 10.0)
+
+    def in_low_snr(self, points: Array, threshold_db: float = 3.0) -> Array:
+        """Whether ``points`` [..., 2] lie in a low-SNR region (noise rise > threshold)."""
+        return self.noise_db(points) > threshold_db
+
+    def gains(self, stations: Array) -> Array:
+        """Free-space channel gains b_l = |b| exp(-i kappa d), |b| ~ lambda_c / (4 pi d).  [L] complex.
+
+        The amplitude is normalised so the SNR per element per bin is ``snr_db`` at
+        ``ref_distance``. Distances are floored at one wavelength (far field).
+        """
+        r = safe_norm(stations - self.emitter, min_norm=self.wavelength)
+        amp0 = 10.0 ** (self.snr_db / 20.0) * self.ref_distance
+        amp = amp0 / r
+        phase = -wavenumber(self.carrier_hz) * r
+        return amp * jnp.exp(1j * phase)
+
+    def snr_db_at(self, points: Array) -> Array:
+        """SNR per element per bin at ``points`` [..., 2], dB (for plots and observations)."""
+        r = safe_norm(points - self.emitter, min_norm=self.wavelength)
+        return self.snr_db - 20.0 * jnp.log10(r / self.ref_distance) - self.noise_db(points)
+
+    def array_angles(self, stations: Array) -> Array:
+        """Array orientation rule: each ULA broadside to the map centre.  [L] rad."""
+        return broadside_angles(stations, jnp.zeros(2, stations.dtype))
+
+    def scenario(self, stations: Array, array_angles: Array | None = None) -> Scenario:
+        """The :class:`Scenario` for stations [L, 2] m in this world. Differentiable in ``stations``."""
+        angles = self.array_angles(stations) if array_angles is None else array_angles
+        return Scenario(stations=stations, array_angles=angles, emitter=self.emitter, freqs=self.freqs,
+                        waveform=self.waveform, gains=self.gains(stations),
+                        noise_var=self.noise_var(stations), carrier_hz=self.carrier_hz,
+                        n_elements=self.n_elements)
+
+    def feasible(self, points: Array) -> Array:
+        """Inside the map and outside the forbidden disc.  [..., 2] -> [...] bool."""
+        inside = jnp.all(jnp.abs(points) <= self.half_extent, axis=-1)
+        outside_disc = jnp.sum((points - self.emitter) ** 2, axis=-1) >= self.forbidden_radius ** 2
+        return inside & outside_disc
+
+    def project(self, points: Array, margin: float = 0.0) -> Array:
+        """Nearest feasible point: clip to the map, then push out of the forbidden disc.
+
+        points [..., 2] m -> [..., 2] m. A point at the emitter itself is pushed along +x.
+        ``margin`` keeps points that far inside the feasible set.
+        """
+        half = self.half_extent - margin
+        p = jnp.clip(points, -half, half)
+        r, e = jax.vmap(direction, in_axes=(None, 0))(self.emitter, p.reshape(-1, 2))
+        r = r.reshape(p.shape[:-1])
+        e = e.reshape(p.shape)
+        r_min = self.forbidden_radius + margin
+        pushed = self.emitter + (r_min * (1 + 1e-6)) * e  # just outside, despite rounding
+        p = jnp.where((r < r_min)[..., None], pushed, p)
+        return jnp.clip(p, -self.half_extent, self.half_extent)

@@ -1,0 +1,147 @@
+"""The CRLB three ways (eq. 15, Slepian–Bangs autodiff, closed form), gradients, invariances."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import random_scene
+from dpdjax.crlb import crlb, crlb_closed_form, crlb_fim, error_bound, fisher_information
+from dpdjax.physics import World, make_scenario
+
+
+def rel(a, b):
+    return float(np.max(np.abs(np.asarray(a) - np.asarray(b))) / np.max(np.abs(np.asarray(b))))
+
+
+def test_eq15_matches_slepian_bangs_and_closed_form(x64):
+    keys = jax.random.split(jax.random.PRNGKey(20), 24)
+    worst_eq15, worst_closed = 0.0, 0.0
+    seen = set()
+    for k in keys:
+        sc = random_scene(k)
+        seen.add((sc.n_stations, sc.n_elements))
+        ref = crlb_fim(sc)
+        assert ref.dtype == jnp.float64
+        worst_eq15 = max(worst_eq15, rel(crlb(sc), ref))
+        worst_closed = max(worst_closed, rel(crlb_closed_form(sc), ref))
+    assert len(seen) > 5  # the sweep really covers several (L, M)
+    assert worst_eq15 <= 1e-6, worst_eq15
+    assert worst_closed <= 1e-6, worst_closed
+
+
+def test_bound_is_sqrt_trace(x64):
+    sc = random_scene(jax.random.PRNGKey(3))
+    np.testing.assert_allclose(error_bound(sc), np.sqrt(np.trace(crlb_fim(sc))), rtol=1e-9)
+
+
+def test_single_station_range_only_term(x64):
+    """Endfire ULA (no bearing information): F = eta M B2 / c^2 e e^T exactly."""
+    J, K, M = 8, 4, 3
+    sc = make_scenario(stations=jnp.array([[0.0, 0.0]]), emitter=jnp.array([3000.0, 0.0]),
+                       array_angles=jnp.array([0.0]), waveform=jnp.ones((J, K), jnp.complex128),
+                       freqs=(jnp.arange(J) - 3.5) * 20e3, gains=jnp.array([2.0 + 0j]),
+                       noise_var=jnp.array([0.5]), n_elements=M)
+    f = fisher_information(sc)
+    eta = 2 * 4.0 * J * K / 0.5
+    w = 2 * np.pi * (np.arange(J) - 3.5) * 20e3
+    expected = eta * M * np.mean(w ** 2) / 299_792_458.0 ** 2
+    np.testing.assert_allclose(f[0, 0], expected, rtol=1e-12)
+    assert abs(float(f[1, 1])) < 1e-12 * expected
+    assert np.isinf(error_bound(sc))  # one endfire station cannot fix a position
+
+
+def test_grad_matches_finite_differences(x64):
+    world = World.default()
+    stations = jnp.array([[2100.0, 300.0], [-900.0, 1800.0], [-400.0, -2500.0], [3000.0, -3000.0]])
+
+    f = jax.jit(lambda st: error_bound(world.scenario(st)))
+
+    g = jax.grad(f)(stations)
+    h = 1e-2
+    fd = np.zeros_like(np.asarray(stations))
+    for i in range(stations.shape[0]):
+        for c in range(2):
+            e = jnp.zeros_like(stations).at[i, c].set(h)
+            fd[i, c] = (f(stations + e) - f(stations - e)) / (2 * h)
+    assert rel(g, fd) <= 1e-5, (g, fd)
+
+    # Also on a plain scene (fixed gains and noise): geometry alone.
+    sc = random_scene(jax.random.PRNGKey(5), L=3)
+    f2 = jax.jit(lambda st: error_bound(sc.replace(stations=st)))
+    g2 = jax.grad(f2)(sc.stations)
+    fd2 = np.zeros(sc.stations.shape)
+    for i in range(3):
+        for c in range(2):
+            e = jnp.zeros_like(sc.stations).at[i, c].set(h)
+            fd2[i, c] = (f2(sc.stations + e) - f2(sc.stations - e)) / (2 * h)
+    assert rel(g2, fd2) <= 1e-5
+
+
+def _rotate(sc, angle, shift):
+    c, s = np.cos(angle), np.sin(angle)
+    rot = jnp.array([[c, -s], [s, c]])
+    return sc.replace(stations=sc.stations @ rot.T + shift, emitter=rot @ sc.emitter + shift,
+                      array_angles=sc.array_angles + angle)
+
+
+@pytest.mark.parametrize("fn", [error_bound, lambda sc: jnp.sqrt(jnp.trace(crlb(sc)))])
+def test_invariances(x64, fn):
+    for seed in range(4):
+        sc = random_scene(jax.random.PRNGKey(100 + seed))
+        b0 = fn(sc)
+        np.testing.assert_allclose(fn(_rotate(sc, 0.7, jnp.array([1234.0, -321.0]))), b0, rtol=1e-9)
+        np.testing.assert_allclose(fn(_rotate(sc, -2.1, jnp.array([0.0, 0.0]))), b0, rtol=1e-9)
+        perm = np.random.default_rng(seed).permutation(sc.n_stations)
+        sc_p = sc.replace(stations=sc.stations[perm], array_angles=sc.array_angles[perm],
+                          gains=sc.gains[perm], noise_var=sc.noise_var[perm])
+        np.testing.assert_allclose(fn(sc_p), b0, rtol=1e-9)
+        np.testing.assert_allclose(fn(sc.replace(freqs=sc.freqs + 5e5)), b0, rtol=1e-8)
+
+
+def test_float32_matches_float64_on_default_world():
+    key = jax.random.PRNGKey(7)
+    stations64 = []
+    with jax.enable_x64(True):
+        world64 = World.default()
+        pts = jax.random.uniform(key, (64, 3, 2), minval=-5000.0, maxval=5000.0, dtype=jnp.float64)
+        pts = world64.project(pts)
+        b64 = np.asarray(jax.vmap(lambda st: error_bound(world64.scenario(st)))(pts))
+        stations64 = np.asarray(pts)
+    world32 = World.default()
+    b32 = np.asarray(jax.vmap(lambda st: error_bound(world32.scenario(st)))(jnp.asarray(stations64, jnp.float32)))
+    assert b32.dtype == np.float32
+    assert np.all(np.isfinite(b64))
+    assert np.max(np.abs(b32 / b64 - 1)) <= 1e-3
+
+
+def test_degenerate_geometries_are_never_nan():
+    world = World.default()
+    cases = {
+        "station on emitter": jnp.array([[0.0, 0.0], [2000.0, 0.0], [0.0, 2000.0]]),
+        "coincident stations": jnp.array([[2000.0, 0.0], [2000.0, 0.0], [0.0, 2000.0]]),
+        "all coincident": jnp.array([[2000.0, 0.0], [2000.0, 0.0], [2000.0, 0.0]]),
+    }
+    bound_fn = jax.jit(lambda s: error_bound(world.scenario(s)))
+    grad_fn = jax.jit(jax.grad(lambda s: error_bound(world.scenario(s))))
+    for name, st in cases.items():
+        b = bound_fn(st)
+        g = grad_fn(st)
+        assert not np.isnan(b), name
+        assert np.all(np.isfinite(g)), name
+    # A singular information matrix: two collinear endfire stations -> +inf bound, zero gradient.
+    sc = make_scenario(stations=jnp.array([[1000.0, 0.0], [3000.0, 0.0]]), emitter=jnp.zeros(2),
+                       array_angles=jnp.array([0.0, 0.0]))
+    assert np.isinf(error_bound(sc))
+    g = jax.grad(lambda s: error_bound(sc.replace(stations=s)))(sc.stations)
+    assert np.all(np.isfinite(g))
+    for fn in (crlb, crlb_fim, crlb_closed_form):
+        assert not np.any(np.isnan(fn(world.scenario(cases["coincident stations"])))), fn
+
+
+def test_vmap_over_geometries_matches_loop():
+    world = World.default()
+    pts = world.project(jax.random.uniform(jax.random.PRNGKey(0), (16, 3, 2), minval=-5e3, maxval=5e3))
+    batched = jax.jit(jax.vmap(lambda st: error_bound(world.scenario(st))))(pts)
+    looped = np.array([error_bound(world.scenario(p)) for p in pts])
+    np.testing.assert_allclose(batched, looped, rtol=1e-5)

@@ -1,0 +1,111 @@
+"""Signal model and world: conventions, statistics, the map, validation."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dpdjax.physics import (SPEED_OF_LIGHT, World, element_offsets, make_scenario, mean_signal,
+                            response, synthesize, wavenumber)
+
+
+def test_steering_convention_broadside_and_endfire(x64):
+    st = jnp.array([[0.0, 0.0], [0.0, 0.0]])
+    sc = make_scenario(stations=st, emitter=jnp.array([0.0, 3000.0]), array_angles=jnp.array([0.0, jnp.pi / 2]),
+                       n_elements=4)
+    g = response(sc, sc.emitter)  # [L, J, M]
+    # Station 0: axis +x, emitter along +y -> broadside, equal phase on all elements.
+    np.testing.assert_allclose(g[0] / g[0][:, :1], 1.0, atol=1e-12)
+    # Station 1: axis +y, emitter along +y -> endfire, phase steps kappa * lambda/2 = pi.
+    d = element_offsets(4, sc.carrier_hz)
+    np.testing.assert_allclose(g[1, 0], np.exp(-1j * 2 * np.pi * sc.freqs[0] * 3000 / SPEED_OF_LIGHT)
+                               * np.exp(1j * wavenumber(sc.carrier_hz) * d), atol=1e-9)
+    assert np.allclose(np.diff(d), SPEED_OF_LIGHT / sc.carrier_hz / 2)
+    assert abs(d.sum()) < 1e-12  # centred ULA
+
+
+def test_synthesized_noise_has_the_model_statistics(x64):
+    sc = make_scenario(stations=jnp.array([[1000.0, 0.0], [0.0, 1000.0]]), emitter=jnp.zeros(2),
+                       noise_var=jnp.array([0.5, 2.0]))
+    zs = jax.vmap(lambda k: synthesize(k, sc))(jax.random.split(jax.random.PRNGKey(0), 64))
+    n = zs - mean_signal(sc)
+    var = np.mean(np.abs(n) ** 2, axis=(0, 2, 3, 4))
+    np.testing.assert_allclose(var, [0.5, 2.0], rtol=0.05)
+    assert abs(np.mean(n ** 2)) < 0.02  # circular: E[n n^T] = 0
+
+
+def test_default_world_snr_and_path_loss(x64):
+    w = World.default()
+    assert w.extent == 10_000.0 and w.forbidden_radius == 1_000.0
+    np.testing.assert_allclose(w.emitter, [0.0, 0.0])
+    clear = jnp.array([[0.0, -4900.0]])
+    assert float(w.noise_db(clear)[0]) < 0.5
+    # Path loss: amplitude ~ 1/d (free space lambda / (4 pi d)).
+    p = jnp.array([[1000.0, 0.0], [2000.0, 0.0]])
+    b = np.abs(w.empirical().gains(p))
+    np.testing.assert_allclose(b[0] / b[1], 2.0, rtol=1e-12)
+    np.testing.assert_allclose(20 * np.log10(b[0]), w.snr_db, atol=1e-9)  # noise floor 1
+
+
+def test_default_regions_cut_the_ring_outside_the_forbidden_disc():
+    w = World.default()
+    theta = jnp.linspace(-jnp.pi, jnp.pi, 720, endpoint=False)
+    ring = 1100.0 * jnp.stack([jnp.cos(theta), jnp.sin(theta)], -1)
+    low = np.asarray(w.in_low_snr(ring))
+    frac = low.mean()
+    assert 0.2 < frac < 0.6, frac  # regions cut the ring, but leave gaps
+    # at least three separate blocked arcs
+    edges = np.sum(low != np.roll(low, 1))
+    assert edges >= 6
+    assert not np.any(np.asarray(w.empirical().in_low_snr(ring)))
+
+
+def test_random_worlds_vmap_and_differ():
+    worlds = jax.vmap(lambda k: World.random(k))(jax.random.split(jax.random.PRNGKey(0), 8))
+    assert worlds.region_centres.shape == (8, 8, 2)
+    pts = jnp.array([[1500.0, 0.0], [0.0, -2000.0]])
+    f = jax.vmap(lambda w: w.noise_db(pts))(worlds)
+    assert f.shape == (8, 2)
+    assert np.std(np.asarray(f)) > 0.1
+    r = np.linalg.norm(np.asarray(worlds.region_centres), axis=-1)
+    assert np.all(r >= 1200.0 - 1e-3)
+
+
+def test_project_makes_points_feasible():
+    w = World.default()
+    pts = jax.random.uniform(jax.random.PRNGKey(1), (500, 2), minval=-8000.0, maxval=8000.0)
+    pts = jnp.concatenate([pts, jnp.zeros((1, 2))])
+    q = w.project(pts)
+    assert np.all(np.asarray(w.feasible(q)))
+    keep = np.asarray(w.feasible(pts))
+    np.testing.assert_allclose(np.asarray(q)[keep], np.asarray(pts)[keep])
+
+
+@pytest.mark.parametrize("kwargs, field", [
+    (dict(extent=-1.0), "extent"),
+    (dict(forbidden_radius=6000.0), "forbidden_radius"),
+    (dict(n_bins=0), "n_bins"),
+    (dict(n_snapshots=0), "n_snapshots"),
+    (dict(n_elements=0), "n_elements"),
+    (dict(snr_db=float("nan")), "snr_db"),
+    (dict(emitter=(9000.0, 0.0)), "emitter"),
+    (dict(regions=[(0, 0, -1, 1, 0, 10)]), "regions"),
+])
+def test_world_validation_names_the_field(kwargs, field):
+    with pytest.raises(ValueError, match=f"^{field}"):
+        World.create(**kwargs)
+
+
+@pytest.mark.parametrize("kwargs, field", [
+    (dict(stations=jnp.zeros((3, 3))), "stations"),
+    (dict(noise_var=jnp.array([1.0, -1.0])), "noise_var"),
+    (dict(gains=jnp.ones(3)), "gains"),
+    (dict(waveform=jnp.ones((5, 2))), "waveform"),
+    (dict(n_elements=0), "n_elements"),
+    (dict(emitter=jnp.array([jnp.nan, 0.0])), "emitter"),
+])
+def test_scenario_validation_names_the_field(kwargs, field):
+    base = dict(stations=jnp.array([[1000.0, 0.0], [0.0, 1000.0]]), emitter=jnp.zeros(2))
+    base.update(kwargs)
+    with pytest.raises(ValueError, match=f"^{field}"):
+        make_scenario(**base)
