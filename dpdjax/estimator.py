@@ -38,6 +38,38 @@ def dpd_statistic(z: Array, scenario: Scenario) -> Array:
     return jnp.einsum("jk,ljkm->ljm", jnp.conj(s), z) / energy[None, :, None]
 
 
+def noise_estimate(z: Array, scenario: Scenario) -> Array:
+    """Per-station noise variance from the least-squares residual of eq. 12.  [L].
+
+    sigma_hat_l^2 = sum_jkm |z_l(j,k) - s(j,k) u_l(j)|^2 / ((K-1) J M): unbiased, computed
+    from the data alone (needs K >= 2).
+    """
+    u = dpd_statistic(z, scenario)
+    resid = z - scenario.waveform[None, :, :, None] * u[:, :, None, :]
+    K = scenario.n_snapshots
+    dof = max(K - 1, 1) * scenario.n_bins * scenario.n_elements
+    return jnp.sum(jnp.abs(resid) ** 2, axis=(1, 2, 3)) / dof
+
+
+def bearing_cosine(u: Array, scenario: Scenario, n_grid: int = 65) -> Array:
+    """Each station's own direction-cosine estimate cos(theta_l) from its statistic.  [L].
+
+    Non-coherent beam scan over bins, max over c in [-1, 1] of sum_j |a(c)^H u_l(j)|^2, with
+    a parabolic refinement between grid points. A ULA measures only cos(theta), the angle
+    between its axis and the incoming direction (front/back ambiguous).
+    """
+    c = jnp.linspace(-1.0, 1.0, n_grid, dtype=jnp.real(u).dtype)
+    d = jnp.asarray(element_offsets(scenario.n_elements, scenario.carrier_hz), dtype=c.dtype)
+    steer_conj = jnp.exp(-1j * wavenumber(scenario.carrier_hz) * c[:, None] * d[None, :])  # [C, M]
+    power = jnp.sum(jnp.abs(jnp.einsum("cm,ljm->lcj", steer_conj, u)) ** 2, axis=-1)  # [L, C]
+    i = jnp.clip(jnp.argmax(power, axis=-1), 1, n_grid - 2)
+    p_m, p_0, p_p = (jnp.take_along_axis(power, (i + o)[:, None], -1)[:, 0] for o in (-1, 0, 1))
+    denom = p_m - 2 * p_0 + p_p
+    offset = jnp.where(denom < 0, 0.5 * (p_m - p_p) / jnp.where(denom < 0, denom, -1.0), 0.0)
+    step = 2.0 / (n_grid - 1)
+    return jnp.clip(c[i] + jnp.clip(offset, -0.5, 0.5) * step, -1.0, 1.0)
+
+
 def _weighted_statistic(u: Array, scenario: Scenario) -> Array:
     """S_j u_l(j) / sigma_l: the data term of eq. 14 with the noise weights folded in.  [L,J,M]."""
     energy = jnp.sum(jnp.abs(scenario.waveform) ** 2, axis=-1)

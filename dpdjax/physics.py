@@ -36,24 +36,27 @@ SPEED_OF_LIGHT = 299_792_458.0  # m/s
 # ---------------------------------------------------------------------------------------
 # DEFAULTS
 # ---------------------------------------------------------------------------------------
-# Carrier 300 MHz: lambda_c ~ 1 m, so a 4-element half-wavelength ULA has a 1.5 m aperture,
-# the size of a vehicle-mounted direction finder.
+# Carrier 300 MHz: lambda_c ~ 1 m. Two elements at lambda/2 (a vehicle-mounted interferometer
+# direction finder). Bearing information in rad^-2 is independent of the carrier for a
+# half-wavelength ULA (kappa^2 D2 = pi^2 sum (m - (M-1)/2)^2), and its position information
+# falls as 1/r^2; with M = 2 it is ~1/12 of the range (TOA) information at 1 km, so the geometry
+# matters: stations bunched at one bearing give ~1.9x the bound of a balanced geometry on the
+# 1 km ring (more further out). M = 4 would make a station's information nearly isotropic at
+# 1 km, and the geometry nearly irrelevant there.
 DEFAULT_CARRIER_HZ = 300e6
-DEFAULT_N_ELEMENTS = 4
+DEFAULT_N_ELEMENTS = 2
 # Bin spacing and count. With a known transmit time the model carries absolute delay, and
 # sum_j exp(i w_j tau) is periodic in tau with period 1/df. The map's diagonal is
 # 10 km * sqrt(2) = 14.14 km, so every delay difference on the map must stay below 1/df:
 # df < c / 14.14 km = 21.2 kHz. df = 20 kHz gives an unambiguous range of c/df = 14.99 km,
 # so the eq. 14 search over the whole map has a single delay period. J = 32 bins give a
-# 640 kHz bandwidth: a range mainlobe of c/(J df) = 468 m, comparable at ~1 km range to the
-# bearing resolution of the aperture, so neither TOA nor AOA information dominates and the
-# geometry problem is genuinely two-dimensional.
+# 640 kHz bandwidth and a range mainlobe of c/(J df) = 468 m.
 DEFAULT_BIN_SPACING_HZ = 20e3
 DEFAULT_N_BINS = 32
 DEFAULT_N_SNAPSHOTS = 8
 # SNR per element per bin (|b|^2 |s|^2 / sigma^2) at 1 km in a clear region. The coherent
-# gain J*K*M = 1024 (30 dB) puts the integrated SNR at ~40 dB at 1 km and ~23 dB at 7 km
-# (path loss), and ~3 dB deep inside a +20 dB low-SNR region at 7 km, where DPD leaves its
+# gain J*K*M = 512 (27 dB) puts the integrated SNR at ~37 dB at 1 km and ~20 dB at 7 km
+# (path loss), and ~0 dB deep inside a +20 dB low-SNR region at 7 km, where DPD leaves its
 # asymptotic regime, as it should.
 DEFAULT_SNR_DB = 10.0
 DEFAULT_REF_DISTANCE = 1000.0  # m
@@ -511,3 +514,30 @@ class World:
         pushed = self.emitter + (r_min * (1 + 1e-6)) * e  # just outside, despite rounding
         p = jnp.where((r < r_min)[..., None], pushed, p)
         return jnp.clip(p, -self.half_extent, self.half_extent)
+
+
+def sample_statistic(key: Array, scenario: Scenario) -> Tuple[Array, Array]:
+    """Draw the DPD statistic and the noise estimate directly from their exact distributions.
+
+    Equivalent in distribution to ``dpdjax.estimator.dpd_statistic(synthesize(key, sc), sc)``
+    and ``dpdjax.estimator.noise_estimate(...)``, at O(LJM) instead of O(LJKM) random numbers:
+
+        u_l(j) ~ CN(b_l gamma_l(j), sigma_l^2 / S_j I_M),
+        sigma_hat_l^2 = R_l / ((K-1) J M),  R_l ~ sigma_l^2 Gamma((K-1) J M, 1),
+
+    where R_l = sum_jkm |z - s u|^2 is the least-squares residual, independent of u.
+
+    Returns:
+      (u [L, J, M] complex, sigma_hat^2 [L]). Needs K >= 2 for the noise estimate.
+    """
+    L, J, K, M = scenario.n_stations, scenario.n_bins, scenario.n_snapshots, scenario.n_elements
+    k_u, k_r = jax.random.split(key)
+    mean = scenario.gains[:, None, None] * response(scenario, scenario.emitter)  # [L, J, M]
+    real_dtype = jnp.real(mean).dtype
+    s_j = jnp.sum(jnp.abs(scenario.waveform) ** 2, axis=-1).astype(real_dtype)
+    scale = jnp.sqrt(scenario.noise_var[:, None, None] / (2 * s_j[None, :, None]))
+    ku1, ku2 = jax.random.split(k_u)
+    noise = scale * (jax.random.normal(ku1, mean.shape, real_dtype) + 1j * jax.random.normal(ku2, mean.shape, real_dtype))
+    dof = max(K - 1, 1) * J * M
+    resid = scenario.noise_var * jax.random.gamma(k_r, float(dof), (L,), real_dtype)
+    return mean + noise, resid / dof

@@ -1,0 +1,112 @@
+"""Gradient-based geometry optimisation through the differentiable CRLB.
+
+Minimise log B(p_1..p_L), B = ``error_bound(world.scenario(stations))`` (gains and noise
+follow the stations through path loss and the noise field), by Adam (optax) with a cosine
+learning-rate decay, projecting onto the feasible set (inside the map, outside the forbidden
+disc) after every step, with gradient components that push against an active constraint
+removed (projected gradient on the active set). Many random starts run vmapped in one jit; the best is returned.
+
+Known optimum in free space (test reference). With the arrays broadside to the emitter and
+free-space gains |b|^2 ~ 1/r^2, station l contributes (see :mod:`dpdjax.crlb`)
+
+    F_l = eta(r_l) [ (A / r_l^2) e_perp e_perp^T + B e e^T ],  A = kappa^2 D2,  B = M B2 / c^2,
+
+and writing e e^T = (I + R(2 theta))/2 with R(2 theta) the reflection by angle 2 theta,
+
+    F = a I + Q,   a = sum_l eta(r_l) (A / r_l^2 + B) / 2,   Q traceless symmetric.
+
+trace(F^-1) = 2a / (a^2 - q^2) >= 2 / a with equality iff Q = 0, i.e. iff
+sum_l w_l exp(2 i theta_l) = 0 with w_l = eta(r_l)(B - A / r_l^2) (the "balanced angles"
+condition of Bishop, Fidan, Anderson, Dogancay and Pathirana, "Optimality analysis of
+sensor-target localization geometries", Automatica 46(3), 2010). Since a decreases in every
+r_l, the optimum puts all stations on the forbidden circle r = R with equal weights and
+sum exp(2 i theta_l) = 0 (e.g. evenly spaced for L >= 3):
+
+    B* = 2 / sqrt(L eta(R) (A / R^2 + B)).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from dpdjax.baselines.common import GeometryResult, feasible_uniform
+from dpdjax.crlb import error_bound, waveform_constants
+from dpdjax.physics import SPEED_OF_LIGHT, World, element_offsets, wavenumber
+
+Array = jax.Array
+
+
+def analytic_optimum_bound(world: World, n_stations: int) -> Array:
+    """The free-space optimum B* = 2 / sqrt(L eta(R) (A/R^2 + B)) (module docstring).  [] m.
+
+    Valid for a world without low-SNR regions, the emitter at the map centre (arrays
+    broadside to it) and L >= 3 (L = 2 needs stations 90 deg apart; also covered).
+    """
+    R = world.forbidden_radius
+    energy, b2 = waveform_constants(world.waveform, world.freqs)
+    amp = 10.0 ** (world.snr_db / 20.0) * world.ref_distance / R
+    eta = 2 * amp ** 2 * energy  # noise floor 1
+    d2 = float((element_offsets(world.n_elements, world.carrier_hz) ** 2).sum())
+    a = wavenumber(world.carrier_hz) ** 2 * d2
+    b = world.n_elements * b2 / SPEED_OF_LIGHT ** 2
+    return 2.0 / jnp.sqrt(n_stations * eta * (a / R ** 2 + b))
+
+
+@functools.partial(jax.jit, static_argnames=("n_stations", "n_starts", "steps"))
+def optimize_geometry(world: World, key: Array, *, n_stations: int, n_starts: int = 64,
+                      steps: int = 400, learning_rate: float = 0.05) -> GeometryResult:
+    """Projected Adam on log error_bound from ``n_starts`` random feasible starts (vmapped).
+
+    Args:
+      world: the world whose bound is minimised (``world`` = the oracle, ``world.empirical()``
+        = the empirical-model baseline).
+      key: PRNG key for the starts.
+      n_stations: L.
+      n_starts: random starts, optimised in parallel.
+      steps: optimisation steps.
+      learning_rate: peak Adam step in km (positions are optimised in km).
+    Returns:
+      GeometryResult with the best start's stations [L, 2] m, its bound on ``world`` and the
+      best-so-far bound per step.
+    """
+    scale = 1000.0  # optimise in km: unit-scale parameters for Adam
+    starts = feasible_uniform(key, world, (n_starts, n_stations)) / scale
+    opt = optax.adam(optax.cosine_decay_schedule(learning_rate, steps, alpha=1e-3))
+
+    def loss(x):
+        return jnp.log(error_bound(world.scenario(x * scale)))
+
+    def project(x):
+        return world.project(x * scale) / scale
+
+    def active_set(x, g):
+        """Drop gradient components that push against an active constraint, so Adam's
+        second moments see only the feasible (tangential) directions."""
+        rel = x - world.emitter / scale
+        r = jnp.sqrt(jnp.sum(rel ** 2, -1, keepdims=True))
+        out = rel / jnp.maximum(r, 1e-9)
+        on_disc = r <= world.forbidden_radius / scale * (1 + 1e-4)
+        radial = jnp.sum(g * out, -1, keepdims=True)
+        g = jnp.where(on_disc & (radial > 0), g - radial * out, g)
+        h = world.half_extent / scale
+        on_wall = (jnp.abs(x) >= h * (1 - 1e-6)) & (jnp.sign(x) * -g > 0)
+        return jnp.where(on_wall, 0.0, g)
+
+    def one_step(carry, _):
+        x, state = carry
+        g = jax.vmap(jax.grad(loss))(x)
+        g = jnp.where(jnp.isfinite(g), g, 0.0)
+        g = jax.vmap(active_set)(x, g)
+        upd, state = opt.update(g, state, x)
+        x = jax.vmap(project)(optax.apply_updates(x, upd))
+        b = jax.vmap(lambda xi: error_bound(world.scenario(xi * scale)))(x)
+        return (x, state), jnp.min(b)
+
+    (x, _), hist = jax.lax.scan(one_step, (starts, opt.init(starts)), None, length=steps)
+    bounds = jax.vmap(lambda xi: error_bound(world.scenario(xi * scale)))(x)
+    best = jnp.argmin(bounds)
+    return GeometryResult(stations=x[best] * scale, bound=bounds[best], history=hist)

@@ -1,0 +1,270 @@
+"""The multi-agent passive-location environment (paper sections 3.1, 4.1-4.2), gymnax style.
+
+``LocationEnv(config)`` holds only static structure; ``reset(key, params)`` and
+``step(key, state, actions, params)`` are pure, so one can vmap over keys (episodes) and over
+``EnvParams`` (worlds) without code changes.
+
+* Agents: L stations, one central (``config.central``). Each picks a discrete action
+  a = (direction, distance): action 0 stays, action 1 + i + D*k moves ``distances[k]`` metres
+  along direction 2 pi i / D (default D = 8 directions x (100, 300, 800) m + stay = 25 actions).
+* Moves: the end position is clipped to the map, then, if inside the forbidden disc, pushed
+  radially onto its boundary. Only end positions are constrained: stations shut their receivers
+  off while moving (paper section 4.2).
+* Starts: uniform within ``start_band`` metres of a uniformly chosen map edge (paper Fig. 3).
+* Observations use only what the stations intercept and know of themselves: each station's
+  received-SNR estimate and direction-cosine estimate (from its own signal statistic, with its
+  own noise estimate from the data), its position, its array axis, the step. The central
+  station also sees every station's features and the DPD estimate of the emitter from all
+  signals: a whole-map grid search at reset, then warm-started Newton steps each step.
+  Nothing in the observations is computed from the true emitter or the noise field.
+* Reward (eq. 27, scalarised): r_t = -log10(B_t / 1 m), B_t = sqrt(trace CRLB) of the geometry
+  after the move at the true emitter, capped at ``bound_cap``. The log makes a 10x better
+  bound worth +1 wherever it happens, so early (far, tens of metres) and late (near, ~1 m)
+  steps are equally well conditioned; it is monotone in the bound, so the optimal geometry is
+  unchanged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Dict, Tuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from dpdjax.crlb import error_bound
+from dpdjax.estimator import bearing_cosine, estimate_from_statistic, refine
+from dpdjax.physics import Scenario, World, sample_statistic
+
+Array = jax.Array
+
+N_AGENT_FEATURES = 7
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Static structure of the environment (hashable; shapes and loop lengths).
+
+    Attributes:
+      n_stations: L >= 2.
+      central: index of the central station, 0 <= central < L.
+      t_max: episode length in steps (paper: 100).
+      n_directions: D, directions evenly spaced from +x.
+      distances: move lengths, m (each > 0).
+      start_band: stations start within this distance of the map edge, m.
+      reset_resolution: grid spacing of the central DPD search at reset, m.
+      n_track: Newton steps per env step for the warm-started DPD tracker.
+      bound_cap: bounds are capped here before the log (m), keeping rewards finite.
+    """
+
+    n_stations: int = 3
+    central: int = 0
+    t_max: int = 100
+    n_directions: int = 8
+    distances: Tuple[float, ...] = (100.0, 300.0, 800.0)
+    start_band: float = 500.0
+    reset_resolution: float = 200.0
+    n_track: int = 3
+    bound_cap: float = 1e4
+
+    def __post_init__(self):
+        def bad(field, msg):
+            raise ValueError(f"{field}: {msg}")
+        if not (isinstance(self.n_stations, int) and self.n_stations >= 2):
+            bad("n_stations", f"must be an integer >= 2, got {self.n_stations!r}")
+        if not (isinstance(self.central, int) and 0 <= self.central < self.n_stations):
+            bad("central", f"must be an integer in [0, n_stations = {self.n_stations}), got {self.central!r}")
+        if not (isinstance(self.t_max, int) and self.t_max >= 1):
+            bad("t_max", f"must be an integer >= 1, got {self.t_max!r}")
+        if not (isinstance(self.n_directions, int) and self.n_directions >= 1):
+            bad("n_directions", f"must be an integer >= 1, got {self.n_directions!r}")
+        if len(self.distances) < 1 or not all(float(d) > 0 for d in self.distances):
+            bad("distances", f"must be a non-empty tuple of lengths > 0 m, got {self.distances!r}")
+        if not self.start_band > 0:
+            bad("start_band", f"must be > 0 m, got {self.start_band!r}")
+        if not self.reset_resolution > 0:
+            bad("reset_resolution", f"must be > 0 m, got {self.reset_resolution!r}")
+        if not (isinstance(self.n_track, int) and self.n_track >= 0):
+            bad("n_track", f"must be an integer >= 0, got {self.n_track!r}")
+        if not self.bound_cap > 1:
+            bad("bound_cap", f"must be > 1 m, got {self.bound_cap!r}")
+
+    @property
+    def n_actions(self) -> int:
+        return 1 + self.n_directions * len(self.distances)
+
+    @property
+    def agent_obs_size(self) -> int:
+        return N_AGENT_FEATURES
+
+    @property
+    def central_obs_size(self) -> int:
+        return self.n_stations * N_AGENT_FEATURES + 2
+
+
+@struct.dataclass
+class EnvParams:
+    """Traced environment parameters: the world (vmappable: a batch of maps)."""
+
+    world: World
+
+
+@struct.dataclass
+class EnvState:
+    """Environment state.
+
+    Attributes:
+      stations: [L, 2] m.
+      estimate: [2] m, the central station's current DPD estimate.
+      t: [] int32, steps taken.
+      bound: [] m, error bound of the current geometry.
+    """
+
+    stations: Array
+    estimate: Array
+    t: Array
+    bound: Array
+
+
+@struct.dataclass
+class Observation:
+    """What the agents see.
+
+    Attributes:
+      agents: [L, F] per-station features: x/h, y/h (h = half extent), t/t_max, received SNR
+        estimate (dB/20), direction-cosine estimate, cos and sin of the array axis.
+      central: [L*F + 2] the central station's input: all stations' features and the DPD
+        estimate / h.
+    """
+
+    agents: Array
+    central: Array
+
+
+def action_displacements(config: EnvConfig) -> Array:
+    """Displacement of every action.  [A, 2] m (row 0 is stay)."""
+    ang = 2 * jnp.pi * jnp.arange(config.n_directions) / config.n_directions
+    unit = jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)  # [D, 2]
+    dist = jnp.asarray(config.distances)
+    moves = (dist[:, None, None] * unit[None]).reshape(-1, 2)  # [len(dist) * D, 2]
+    return jnp.concatenate([jnp.zeros((1, 2)), moves], 0)
+
+
+def known_scenario(world: World, stations: Array, noise_hat: Array) -> Scenario:
+    """What the stations know: geometry, array axes, waveform and their own noise estimates.
+
+    The emitter and the gains are set to NaN so any use of them would poison the output.
+    """
+    L = stations.shape[0]
+    return Scenario(stations=stations, array_angles=world.array_angles(stations),
+                    emitter=jnp.full((2,), jnp.nan, stations.dtype), freqs=world.freqs,
+                    waveform=world.waveform, gains=jnp.full((L,), jnp.nan, world.waveform.dtype),
+                    noise_var=noise_hat, carrier_hz=world.carrier_hz, n_elements=world.n_elements)
+
+
+def agent_features(u: Array, known: Scenario, t: Array, *, t_max: int, half_extent: float) -> Array:
+    """Per-station features from each station's own statistic u [L,J,M] and knowledge.  [L, F]."""
+    s_j = jnp.sum(jnp.abs(known.waveform) ** 2, axis=-1)
+    K = known.n_snapshots
+    sig_power = jnp.mean(jnp.abs(u) ** 2 - known.noise_var[:, None, None] / s_j[None, :, None], axis=(1, 2))
+    snr = sig_power * jnp.mean(s_j) / K / known.noise_var
+    snr_db = 10 * jnp.log10(jnp.maximum(snr, 1e-3))
+    cos_hat = bearing_cosine(u, known)
+    L = known.stations.shape[0]
+    ang = known.array_angles
+    return jnp.concatenate([
+        known.stations / half_extent,
+        jnp.full((L, 1), t / t_max, known.stations.dtype),
+        (snr_db / 20.0)[:, None],
+        cos_hat[:, None],
+        jnp.cos(ang)[:, None],
+        jnp.sin(ang)[:, None],
+    ], axis=-1)
+
+
+class LocationEnv:
+    """The passive-location task: pure ``reset`` / ``step`` over :class:`EnvState`.
+
+    Example:
+      >>> env = LocationEnv(EnvConfig())
+      >>> params = env.default_params()
+      >>> obs, state = env.reset(jax.random.PRNGKey(0), params)
+      >>> obs, state, reward, done, info = env.step(jax.random.PRNGKey(1), state,
+      ...                                           jnp.zeros(3, jnp.int32), params)
+    """
+
+    def __init__(self, config: EnvConfig = EnvConfig()):
+        self.config = config
+        self._moves = action_displacements(config)
+
+    def default_params(self) -> EnvParams:
+        return EnvParams(world=World.default())
+
+    # -- pieces ------------------------------------------------------------------------
+    def sample_starts(self, key: Array, world: World) -> Array:
+        """Random positions within ``start_band`` of a random edge.  [L, 2] m."""
+        L = self.config.n_stations
+        h = world.half_extent
+        k_side, k_along, k_in = jax.random.split(key, 3)
+        side = jax.random.randint(k_side, (L,), 0, 4)
+        along = jax.random.uniform(k_along, (L,), minval=-h, maxval=h)
+        inward = h - jax.random.uniform(k_in, (L,), minval=0.0, maxval=self.config.start_band)
+        # side 0: east (+x), 1: north, 2: west, 3: south
+        x = jnp.select([side == 0, side == 1, side == 2], [inward, along, -inward], along)
+        y = jnp.select([side == 0, side == 1, side == 2], [along, inward, along], -inward)
+        return world.project(jnp.stack([x, y], -1))
+
+    def move(self, stations: Array, actions: Array, world: World) -> Array:
+        """Apply discrete actions [L] int to stations [L, 2]; end positions made feasible."""
+        return world.project(stations + self._moves[actions].astype(stations.dtype))
+
+    def reward(self, bound: Array) -> Array:
+        """r = -log10(min(bound, cap) / 1 m)."""
+        return -jnp.log10(jnp.minimum(bound, self.config.bound_cap))
+
+    def _sense(self, key: Array, world: World, stations: Array):
+        u, noise_hat = sample_statistic(key, world.scenario(stations))
+        return u, known_scenario(world, stations, noise_hat)
+
+    def _observe(self, u, known, t, estimate, world) -> Observation:
+        feats = agent_features(u, known, t, t_max=self.config.t_max, half_extent=world.half_extent)
+        central = jnp.concatenate([feats.ravel(), estimate / world.half_extent])
+        return Observation(agents=feats, central=central)
+
+    def _bound(self, world: World, stations: Array) -> Array:
+        return error_bound(world.scenario(stations))
+
+    # -- API ---------------------------------------------------------------------------
+    def reset(self, key: Array, params: EnvParams) -> Tuple[Observation, EnvState]:
+        world = params.world
+        k_start, k_sense = jax.random.split(key)
+        stations = self.sample_starts(k_start, world)
+        u, known = self._sense(k_sense, world, stations)
+        h = world.half_extent
+        estimate = estimate_from_statistic(u, known, bounds=((-h, h), (-h, h)),
+                                           resolution=self.config.reset_resolution, n_refine=6)
+        t = jnp.zeros((), jnp.int32)
+        state = EnvState(stations=stations, estimate=estimate, t=t, bound=self._bound(world, stations))
+        return self._observe(u, known, t, estimate, world), state
+
+    def step(self, key: Array, state: EnvState, actions: Array, params: EnvParams
+             ) -> Tuple[Observation, EnvState, Array, Array, Dict[str, Array]]:
+        world = params.world
+        stations = self.move(state.stations, actions, world)
+        u, known = self._sense(key, world, stations)
+        h = world.half_extent
+        estimate = refine(u, known, state.estimate, radius=200.0, n_iter=self.config.n_track,
+                          bounds=((-h, h), (-h, h)))
+        estimate = jnp.where(jnp.all(jnp.isfinite(estimate)), estimate, state.estimate)
+        t = state.t + 1
+        bound = self._bound(world, stations)
+        new_state = EnvState(stations=stations, estimate=estimate, t=t, bound=bound)
+        obs = self._observe(u, known, t, estimate, world)
+        done = t >= self.config.t_max
+        info = {
+            "bound": bound,
+            "estimate_error": jnp.linalg.norm(estimate - world.emitter),
+            "in_low_snr": world.in_low_snr(stations),
+        }
+        return obs, new_state, self.reward(bound), done, info

@@ -1,0 +1,68 @@
+"""Plotting helpers (matplotlib, NumPy inputs only). Used by the CLIs, experiments and notebooks."""
+
+from __future__ import annotations
+
+from typing import Dict, Optional
+
+import numpy as np
+
+
+def _mpl():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def noise_field_grid(world, n: int = 201):
+    """Noise rise (dB) of ``world`` on an n x n grid: (xs [n] m, ys [n] m, field [n, n] dB)."""
+    import jax.numpy as jnp
+    h = world.half_extent
+    xs = np.linspace(-h, h, n)
+    gx, gy = np.meshgrid(xs, xs, indexing="xy")
+    field = np.asarray(world.noise_db(jnp.asarray(np.stack([gx, gy], -1))))
+    return xs, xs, field
+
+
+def plot_map(ax, world, *, geometries: Optional[Dict[str, np.ndarray]] = None,
+             trajectories: Optional[Dict[str, np.ndarray]] = None, title: str = ""):
+    """Draw the noise field, forbidden disc, emitter and station geometries on ``ax``.
+
+    geometries: name -> [L, 2] m; trajectories: name -> [T, L, 2] m.
+    """
+    plt = _mpl()
+    xs, ys, field = noise_field_grid(world)
+    km = 1e-3
+    im = ax.imshow(field, origin="lower", extent=[xs[0] * km, xs[-1] * km, ys[0] * km, ys[-1] * km],
+                   cmap="Greens", vmin=0, vmax=max(20.0, float(field.max())))
+    ax.contour(xs * km, ys * km, field, levels=[3.0], colors="green", linewidths=0.8)
+    em = np.asarray(world.emitter) * km
+    ax.add_patch(plt.Circle(em, world.forbidden_radius * km, color="grey", alpha=0.35, lw=0))
+    ax.plot(*em, marker="*", color="k", ms=14, label="emitter")
+    markers = "o^sDvP<>"
+    for i, (name, st) in enumerate((trajectories or {}).items()):
+        st = np.asarray(st) * km
+        for l in range(st.shape[1]):
+            ax.plot(st[:, l, 0], st[:, l, 1], "-", lw=1, color=f"C{i}", alpha=0.7)
+        ax.plot(st[-1, :, 0], st[-1, :, 1], markers[i % 8], color=f"C{i}", ms=8, label=name)
+    for i, (name, st) in enumerate((geometries or {}).items()):
+        st = np.asarray(st) * km
+        j = i + len(trajectories or {})
+        ax.plot(st[:, 0], st[:, 1], markers[j % 8], color=f"C{j}", ms=9, mfc="none", mew=2, label=name)
+    ax.set_xlabel("x (km)")
+    ax.set_ylabel("y (km)")
+    ax.set_title(title)
+    ax.set_aspect("equal")
+    ax.legend(loc="upper right", fontsize=7)
+    return im
+
+
+def save_map(path, world, **kwargs):
+    """Save :func:`plot_map` to ``path`` (PNG)."""
+    plt = _mpl()
+    fig, ax = plt.subplots(figsize=(7, 6))
+    im = plot_map(ax, world, **kwargs)
+    fig.colorbar(im, ax=ax, label="noise rise (dB)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,133 @@
+"""The multi-agent environment: feasibility, reward, episode length, determinism, no leaks."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dpdjax.crlb import error_bound
+from dpdjax.env import EnvConfig, EnvParams, LocationEnv, agent_features, known_scenario
+from dpdjax.estimator import dpd_statistic, noise_estimate
+from dpdjax.physics import World, sample_statistic, synthesize
+
+CFG = EnvConfig(t_max=12)
+
+
+def random_rollout(env, params, key, n_envs=16):
+    keys = jax.random.split(key, n_envs)
+    obs, state = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
+
+    def body(state, k):
+        ka, ks = jax.random.split(k)
+        a = jax.random.randint(ka, (n_envs, env.config.n_stations), 0, env.config.n_actions)
+        obs, state, r, done, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+            jax.random.split(ks, n_envs), state, a, params)
+        return state, (state, r, done, info, obs)
+
+    return state, jax.lax.scan(body, state, jax.random.split(key, env.config.t_max))[1]
+
+
+@pytest.fixture(scope="module")
+def rollout():
+    env = LocationEnv(CFG)
+    params = env.default_params()
+    return env, params, jax.jit(lambda k: random_rollout(env, params, k))(jax.random.PRNGKey(0))
+
+
+def test_moves_stay_in_map_and_out_of_disc(rollout):
+    env, params, (_, (states, *_)) = rollout
+    st = np.asarray(states.stations)
+    assert np.all(np.abs(st) <= params.world.half_extent + 1e-3)
+    r = np.linalg.norm(st - np.asarray(params.world.emitter), axis=-1)
+    assert np.all(r >= params.world.forbidden_radius * (1 - 1e-6))
+    # Aggressive inward moves from right next to the disc stay out of it.
+    st0 = jnp.array([[1050.0, 0.0], [0.0, -1020.0], [-4990.0, 4990.0]])
+    a_in = jnp.array([1 + 4 + 16, 1 + 2 + 16, 1 + 3 + 16])  # 800 m west, north, north-west
+    moved = env.move(st0, a_in, params.world)
+    assert np.all(np.asarray(params.world.feasible(moved)))
+
+
+def test_reward_is_scalarised_bound_of_the_state(rollout):
+    env, params, (_, (states, rewards, _, info, _)) = rollout
+    direct = jax.vmap(jax.vmap(lambda st: error_bound(params.world.scenario(st))))(states.stations)
+    np.testing.assert_allclose(info["bound"], direct, rtol=1e-5)
+    np.testing.assert_allclose(states.bound, direct, rtol=1e-5)
+    np.testing.assert_allclose(rewards, -np.log10(np.asarray(direct)), rtol=1e-5, atol=1e-6)
+
+
+def test_episodes_end_at_t_max(rollout):
+    env, params, (_, (states, _, done, _, _)) = rollout
+    done = np.asarray(done)
+    assert not done[:-1].any() and done[-1].all()
+    assert np.all(np.asarray(states.t)[-1] == CFG.t_max)
+
+
+def test_same_key_same_episode():
+    env = LocationEnv(CFG)
+    params = env.default_params()
+    f = jax.jit(lambda k: random_rollout(env, params, k, n_envs=4)[1])
+    a, b = f(jax.random.PRNGKey(3)), f(jax.random.PRNGKey(3))
+    c = f(jax.random.PRNGKey(4))
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(x, y)
+    assert not np.allclose(a[0].stations, c[0].stations)
+
+
+def test_starts_near_the_edge():
+    env = LocationEnv(EnvConfig(n_stations=5))
+    world = World.default()
+    st = jax.vmap(lambda k: env.sample_starts(k, world))(jax.random.split(jax.random.PRNGKey(0), 200))
+    dist_to_edge = world.half_extent - np.max(np.abs(np.asarray(st)), axis=-1)
+    assert np.all(dist_to_edge <= env.config.start_band + 1e-3)
+    assert np.all(dist_to_edge >= -1e-3)
+
+
+def test_observations_use_nothing_of_the_emitter_or_noise_field():
+    """Features are a function of (signal statistic, own noise estimate, own geometry) only:
+    the knowledge scenario carries NaN for the emitter and gains, and the outputs stay finite.
+    Changing the noise field or emitter changes observations only through the signals."""
+    env = LocationEnv(CFG)
+    world = World.default()
+    stations = jnp.array([[3000.0, 1000.0], [-2500.0, 2000.0], [100.0, -4000.0]])
+    u, nh = sample_statistic(jax.random.PRNGKey(0), world.scenario(stations))
+    known = known_scenario(world, stations, nh)
+    assert np.all(np.isnan(np.asarray(known.emitter))) and np.all(np.isnan(np.asarray(known.gains)))
+    feats = agent_features(u, known, jnp.array(3), t_max=CFG.t_max, half_extent=world.half_extent)
+    assert np.all(np.isfinite(np.asarray(feats)))
+    # Same signal statistic, a different world (other emitter and noise field): same features.
+    other = World.random(jax.random.PRNGKey(9), random_emitter=True)
+    feats_other = agent_features(u, known_scenario(other, stations, nh), jnp.array(3),
+                                 t_max=CFG.t_max, half_extent=other.half_extent)
+    np.testing.assert_allclose(feats, feats_other, rtol=1e-6)
+    # The whole env observation, from a world whose field is swapped but signals reproduced:
+    obs, state = env.reset(jax.random.PRNGKey(1), EnvParams(world=world))
+    assert np.all(np.isfinite(np.asarray(obs.central)))
+
+
+def test_sampled_statistic_matches_synthesized_in_distribution(x64):
+    world = World.default()
+    sc = world.scenario(jnp.array([[3000.0, 1000.0], [-2500.0, 2000.0]]))
+    keys = jax.random.split(jax.random.PRNGKey(0), 4000)
+    u_syn = jax.vmap(lambda k: dpd_statistic(synthesize(k, sc), sc))(keys)
+    n_syn = jax.vmap(lambda k: noise_estimate(synthesize(k, sc), sc))(keys)
+    u_dir, n_dir = jax.vmap(lambda k: sample_statistic(k, sc))(keys)
+    np.testing.assert_allclose(u_syn.mean(0), u_dir.mean(0), atol=4 * float(jnp.sqrt(u_dir.var(0).max() / 4000)))
+    np.testing.assert_allclose(u_syn.var(0), u_dir.var(0), rtol=0.12)
+    np.testing.assert_allclose(n_syn.mean(0), n_dir.mean(0), rtol=0.01)
+    np.testing.assert_allclose(n_syn.std(0), n_dir.std(0), rtol=0.1)
+
+
+def test_vmap_over_worlds():
+    env = LocationEnv(CFG)
+    worlds = jax.vmap(lambda k: World.random(k))(jax.random.split(jax.random.PRNGKey(0), 3))
+    obs, state = jax.vmap(env.reset, in_axes=(0, 0))(jax.random.split(jax.random.PRNGKey(1), 3),
+                                                     EnvParams(world=worlds))
+    assert state.stations.shape == (3, 3, 2)
+    assert np.all(np.isfinite(np.asarray(state.bound)))
+
+
+def test_config_validation_names_the_field():
+    for kwargs, field in [(dict(n_stations=1), "n_stations"), (dict(central=3), "central"),
+                          (dict(t_max=0), "t_max"), (dict(distances=(100.0, -5.0)), "distances")]:
+        with pytest.raises(ValueError, match=f"^{field}"):
+            EnvConfig(**kwargs)
