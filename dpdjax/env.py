@@ -65,7 +65,7 @@ class EnvConfig:
     distances: Tuple[float, ...] = (100.0, 300.0, 800.0)
     start_band: float = 500.0
     reset_resolution: float = 200.0
-    n_track: int = 3
+    n_track: int = 1
     bound_cap: float = 1e4
 
     def __post_init__(self):

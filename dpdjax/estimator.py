@@ -51,23 +51,21 @@ def noise_estimate(z: Array, scenario: Scenario) -> Array:
     return jnp.sum(jnp.abs(resid) ** 2, axis=(1, 2, 3)) / dof
 
 
-def bearing_cosine(u: Array, scenario: Scenario, n_grid: int = 65) -> Array:
+def bearing_cosine(u: Array, scenario: Scenario) -> Array:
     """Each station's own direction-cosine estimate cos(theta_l) from its statistic.  [L].
 
-    Non-coherent beam scan over bins, max over c in [-1, 1] of sum_j |a(c)^H u_l(j)|^2, with
-    a parabolic refinement between grid points. A ULA measures only cos(theta), the angle
-    between its axis and the incoming direction (front/back ambiguous).
+    Phase interferometry across adjacent elements: R_l = sum_j sum_m u_l(j,m+1) conj(u_l(j,m))
+    has phase kappa (d_{m+1} - d_m) cos(theta) = pi cos(theta) for a half-wavelength ULA, so
+    cos(theta_hat) = arg(R_l) / pi: unambiguous, O(JM), and the ML estimate for M = 2. A ULA
+    measures only cos(theta), the angle between its axis and the incoming direction (front/back
+    ambiguous). Returns 0 for a single-element array.
     """
-    c = jnp.linspace(-1.0, 1.0, n_grid, dtype=jnp.real(u).dtype)
-    d = jnp.asarray(element_offsets(scenario.n_elements, scenario.carrier_hz), dtype=c.dtype)
-    steer_conj = jnp.exp(-1j * wavenumber(scenario.carrier_hz) * c[:, None] * d[None, :])  # [C, M]
-    power = jnp.sum(jnp.abs(jnp.einsum("cm,ljm->lcj", steer_conj, u)) ** 2, axis=-1)  # [L, C]
-    i = jnp.clip(jnp.argmax(power, axis=-1), 1, n_grid - 2)
-    p_m, p_0, p_p = (jnp.take_along_axis(power, (i + o)[:, None], -1)[:, 0] for o in (-1, 0, 1))
-    denom = p_m - 2 * p_0 + p_p
-    offset = jnp.where(denom < 0, 0.5 * (p_m - p_p) / jnp.where(denom < 0, denom, -1.0), 0.0)
-    step = 2.0 / (n_grid - 1)
-    return jnp.clip(c[i] + jnp.clip(offset, -0.5, 0.5) * step, -1.0, 1.0)
+    if scenario.n_elements < 2:
+        return jnp.zeros(u.shape[0], jnp.real(u).dtype)
+    r = jnp.sum(u[:, :, 1:] * jnp.conj(u[:, :, :-1]), axis=(1, 2))
+    spacing = float(element_offsets(2, scenario.carrier_hz)[1] - element_offsets(2, scenario.carrier_hz)[0])
+    cos_t = jnp.angle(r) / (wavenumber(scenario.carrier_hz) * spacing)
+    return jnp.clip(cos_t, -1.0, 1.0)
 
 
 def _weighted_statistic(u: Array, scenario: Scenario) -> Array:
@@ -76,9 +74,17 @@ def _weighted_statistic(u: Array, scenario: Scenario) -> Array:
     return u * energy[None, :, None] / jnp.sqrt(scenario.noise_var)[:, None, None]
 
 
-def cost_from_statistic(u: Array, scenario: Scenario, points: Array) -> Array:
-    """Eq. 14 cost C(p) for a precomputed statistic u [L,J,M] at points [G,2] -> [G]."""
+def cost_from_statistic(u: Array, scenario: Scenario, points: Array, method: str = "direct") -> Array:
+    """Eq. 14 cost C(p) for a precomputed statistic u [L,J,M] at points [G,2] -> [G].
+
+    method "direct": the exact sum over bins, O(G L J M). "fft": the FFT delay table with
+    linear interpolation, O(G L M + L M N log N), ~0.5% accurate; needs uniform bins.
+    """
     y = _weighted_statistic(u, scenario)
+    if method == "fft":
+        return _cost_weighted_fft(y, scenario, points)
+    if method != "direct":
+        raise ValueError(f"method: must be 'direct' or 'fft', got {method!r}")
     return _cost_weighted(y, scenario, points)
 
 
@@ -97,6 +103,46 @@ def _cost_weighted(y: Array, scenario: Scenario, points: Array) -> Array:
     phase = jnp.exp(1j * 2 * jnp.pi * delay[..., None] * scenario.freqs)  # exp(+i w_j tau) [G, L, J]
     t = jnp.einsum("glm,ljm->glj", steer_conj, y)
     beam = jnp.sum(phase * t, axis=-1)  # [G, L]
+    return jnp.sum(jnp.real(beam) ** 2 + jnp.imag(beam) ** 2, axis=-1)
+
+
+def delay_table(y: Array, scenario: Scenario, oversample: int = 16) -> Array:
+    """Tabulate sum_j y[l,j,m] exp(i 2 pi (freqs[j] - freqs[0]) tau) on tau_n = n / (N df).
+
+    One zero-padded FFT per (station, element), N = oversample * J, covering one delay period
+    1/df. Requires uniformly spaced bins (df = freqs[1] - freqs[0]). Returns [L, N, M].
+    """
+    J = y.shape[1]
+    n = oversample * J
+    return n * jnp.fft.ifft(y, n=n, axis=1)
+
+
+def _cost_weighted_fft(y: Array, scenario: Scenario, points: Array, oversample: int = 16) -> Array:
+    """Eq. 14 from the FFT delay table with linear interpolation: O(G L M) after O(L M N log N).
+
+    The common phase exp(i 2 pi freqs[0] tau_l) of station l cancels in |.|^2, so only the
+    table is needed. Linear interpolation at oversample 16 is accurate to ~0.5% (the grid
+    search only ranks points; refinement uses the exact sum).
+    """
+    table = delay_table(y, scenario, oversample)  # [L, N, M]
+    L, n, M = table.shape
+    df = scenario.freqs[1] - scenario.freqs[0] if scenario.n_bins > 1 else jnp.asarray(1.0, points.dtype)
+    diff = points[:, None, :] - scenario.stations[None, :, :]  # [G, L, 2]
+    sq = jnp.sum(diff * diff, axis=-1)
+    pos = sq > 0
+    r = jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+    axis = jnp.stack([jnp.cos(scenario.array_angles), jnp.sin(scenario.array_angles)], -1)
+    cos_theta = jnp.where(pos, jnp.sum(diff * axis[None], -1) / jnp.where(pos, r, 1.0), 0.0)
+    d = jnp.asarray(element_offsets(scenario.n_elements, scenario.carrier_hz), dtype=r.dtype)
+    steer_conj = jnp.exp(-1j * wavenumber(scenario.carrier_hz) * cos_theta[..., None] * d)  # [G, L, M]
+    x = jnp.mod(r / SPEED_OF_LIGHT * df * n, n)  # fractional table index [G, L]
+    i0 = jnp.floor(x).astype(jnp.int32)
+    frac = (x - i0)[..., None]
+    i1 = jnp.mod(i0 + 1, n)
+    i0 = jnp.mod(i0, n)
+    lidx = jnp.arange(L)[None, :]
+    h = (1 - frac) * table[lidx, i0] + frac * table[lidx, i1]  # [G, L, M]
+    beam = jnp.sum(steer_conj * h, axis=-1)
     return jnp.sum(jnp.real(beam) ** 2 + jnp.imag(beam) ** 2, axis=-1)
 
 
@@ -170,9 +216,10 @@ def refine(u: Array, scenario: Scenario, p0: Array, *, radius: float = DEFAULT_R
     return p
 
 
-@functools.partial(jax.jit, static_argnames=("bounds", "resolution", "n_refine"))
+@functools.partial(jax.jit, static_argnames=("bounds", "resolution", "n_refine", "method"))
 def estimate(z: Array, scenario: Scenario, *, bounds: Bounds,
-             resolution: float = DEFAULT_RESOLUTION, n_refine: int = DEFAULT_N_REFINE) -> Array:
+             resolution: float = DEFAULT_RESOLUTION, n_refine: int = DEFAULT_N_REFINE,
+             method: str = "fft") -> Array:
     """DPD position estimate (eq. 14): coarse grid over ``bounds``, then Newton refinement.
 
     Args:
@@ -182,6 +229,8 @@ def estimate(z: Array, scenario: Scenario, *, bounds: Bounds,
       resolution: static grid spacing, m. Must resolve the cost's mainlobe (about
         c / (J df) wide in range); the default 100 m suits the default 640 kHz band.
       n_refine: static number of trust-region Newton steps.
+      method: static, how the grid search evaluates eq. 14: "fft" (default; uniform bins) or
+        "direct" (the reference sum). Refinement always uses the exact sum.
     Returns:
       [2] m, the estimate.
 
@@ -191,16 +240,17 @@ def estimate(z: Array, scenario: Scenario, *, bounds: Bounds,
       >>> p = estimate(mean_signal(sc), sc, bounds=((-5e3, 5e3), (-5e3, 5e3)))
     """
     u = dpd_statistic(z, scenario)
-    return estimate_from_statistic(u, scenario, bounds=bounds, resolution=resolution, n_refine=n_refine)
+    return estimate_from_statistic(u, scenario, bounds=bounds, resolution=resolution, n_refine=n_refine,
+                                   method=method)
 
 
 def estimate_from_statistic(u: Array, scenario: Scenario, *, bounds: Bounds,
                             resolution: float = DEFAULT_RESOLUTION,
-                            n_refine: int = DEFAULT_N_REFINE) -> Array:
+                            n_refine: int = DEFAULT_N_REFINE, method: str = "fft") -> Array:
     """:func:`estimate` from the statistic u [L,J,M] (see :func:`dpd_statistic`).  -> [2] m."""
     pts, _ = grid_points(bounds, resolution)
     pts = pts.astype(jnp.real(u).dtype)
-    cost = cost_from_statistic(u, scenario, pts)
+    cost = cost_from_statistic(u, scenario, pts, method=method)
     p0 = pts[jnp.argmax(cost)]
     return refine(u, scenario, p0, radius=resolution, n_iter=n_refine, bounds=bounds)
 

@@ -1,0 +1,274 @@
+"""The training script: chunked jitted training with orbax checkpoints, resume, and a summary.
+
+    python -m dpdjax.train --preset {smoke,paper} --seed N --out DIR [--resume] [--no-comm]
+
+Writes DIR/config.json (refused on --resume if it differs), DIR/checkpoints/ (orbax, one per
+chunk), DIR/metrics.jsonl (one line per chunk), DIR/summary.json and DIR/learning_curve.png.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import sys
+import time
+import warnings
+from typing import Literal, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """Train the VDN/IB agents on the paper's passive-location task."""
+
+    out: str
+    """run directory (created; checkpoints, metrics, summary and plots go here)"""
+    preset: Literal["smoke", "paper"] = "paper"
+    """training preset: smoke (seconds) or paper (the paper's scenario, minutes)"""
+    seed: int = 0
+    """PRNG seed of the run"""
+    resume: bool = False
+    """continue from the latest checkpoint in --out"""
+    no_comm: bool = False
+    """naive agents: the central station sends no message (the paper's ablation)"""
+    updates: Optional[int] = None
+    """override the preset's number of updates"""
+    progress: bool = True
+    """show a progress bar"""
+
+
+class UsageError(Exception):
+    """A bad flag, preset or path: reported in one line, exit status 2."""
+
+
+def params_digest(params) -> str:
+    """sha256 over the bytes of every parameter leaf, in tree order."""
+    h = hashlib.sha256()
+    for leaf in jax.tree.leaves(params):
+        h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+    return h.hexdigest()
+
+
+def config_dict(config, args: Args) -> dict:
+    return dict(train=_jsonable(dataclasses.asdict(config)), preset=args.preset, seed=args.seed,
+                comm=not args.no_comm)
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    return x
+
+
+def _manager(directory: str):
+    import orbax.checkpoint as ocp
+    options = ocp.CheckpointManagerOptions(max_to_keep=3, create=True, enable_async_checkpointing=False)
+    return ocp.CheckpointManager(os.path.abspath(directory), options=options)
+
+
+def restore_latest(manager, abstract_state):
+    """Restore the newest readable checkpoint; fall back to older ones with a warning."""
+    import orbax.checkpoint as ocp
+    steps = sorted(manager.all_steps(), reverse=True)
+    if not steps:
+        raise UsageError(f"--resume: no checkpoint in {manager.directory}")
+    for i, step in enumerate(steps):
+        try:
+            state = manager.restore(step, args=ocp.args.StandardRestore(abstract_state))
+            if i:
+                warnings.warn(f"latest checkpoint(s) {steps[:i]} unreadable; resumed from step {step}")
+            return step, state
+        except Exception as e:  # corrupt or partial checkpoint
+            warnings.warn(f"checkpoint {step} unreadable ({type(e).__name__}: {str(e)[:120]}); trying older")
+    raise UsageError(f"--resume: no readable checkpoint in {manager.directory} (tried {steps})")
+
+
+def _read_metrics(path: str, max_update: int):
+    rows = []
+    if os.path.exists(path):
+        with open(path) as f:
+            for line in f:
+                line = line.strip()
+                if not line:
+                    continue
+                try:
+                    row = json.loads(line)
+                except json.JSONDecodeError:
+                    break  # a line cut by a kill: everything after it is redone
+                if row["update_end"] <= max_update:
+                    rows.append(row)
+    return rows
+
+
+def _write_metrics(path: str, rows):
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        for r in rows:
+            f.write(json.dumps(r) + "\n")
+    os.replace(tmp, path)
+
+
+def plot_learning_curve(path: str, rows, title: str):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    ret = np.concatenate([r["episode_return"] for r in rows])
+    fb = np.concatenate([r["final_bound"] for r in rows])
+    ib = np.concatenate([r["ib_loss"] for r in rows])
+    x = np.arange(1, len(ret) + 1)
+    fig, axes = plt.subplots(3, 1, figsize=(7, 7.5), sharex=True)
+    axes[0].plot(x, ret)
+    axes[0].set_ylabel("episode return")
+    axes[1].plot(x, fb)
+    axes[1].set_yscale("log")
+    axes[1].set_ylabel("final bound (m)")
+    axes[2].plot(x, ib)
+    axes[2].set_ylabel("IB loss")
+    axes[2].set_xlabel("update")
+    axes[0].set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(args: Args) -> dict:
+    from dpdjax.train import PRESETS, HParams, evaluate, init_runner, make_chunk, make_learner
+
+    if args.preset not in PRESETS:
+        raise UsageError(f"--preset: must be one of {sorted(PRESETS)}, got {args.preset!r}")
+    config = PRESETS[args.preset]
+    config = dataclasses.replace(config, comm=not args.no_comm)
+    if args.updates is not None:
+        if args.updates < 1:
+            raise UsageError(f"--updates: must be >= 1, got {args.updates}")
+        config = dataclasses.replace(config, n_updates=args.updates)
+    out = args.out
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise UsageError(f"--out: {out} exists and is not a directory")
+    cfg_path = os.path.join(out, "config.json")
+    ckpt_dir = os.path.join(out, "checkpoints")
+    metrics_path = os.path.join(out, "metrics.jsonl")
+    cfg_json = config_dict(config, args)
+    if args.resume:
+        if not os.path.exists(cfg_path):
+            raise UsageError(f"--resume: {cfg_path} not found (nothing to resume)")
+        with open(cfg_path) as f:
+            saved = json.load(f)
+        if saved != cfg_json:
+            diff = sorted(k for k in set(saved) | set(cfg_json) if saved.get(k) != cfg_json.get(k))
+            raise UsageError(f"--resume: {out} was written with another config (differs in {diff}); "
+                             "use a new --out or the same flags")
+    else:
+        if os.path.exists(ckpt_dir) and os.listdir(ckpt_dir):
+            raise UsageError(f"--out: {out} already holds a run; pass --resume or choose a new directory")
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"--out: cannot create {out}: {e.strerror}") from None
+    tmp = cfg_path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(cfg_json, f, indent=2)
+    os.replace(tmp, cfg_path)
+
+    hp = HParams()
+    learner = make_learner(config)
+    runner = init_runner(learner, jax.random.PRNGKey(args.seed), hp)
+    manager = _manager(ckpt_dir)
+    rows = []
+    if args.resume:
+        step, runner = restore_latest(manager, runner)
+        rows = _read_metrics(metrics_path, step)
+    start_update = int(runner.update)
+
+    chunk = make_chunk(config, config.chunk_updates)
+    last = config.n_updates % config.chunk_updates
+    last_chunk = make_chunk(config, last) if last else chunk
+    bar = None
+    if args.progress:
+        from tqdm import tqdm
+        bar = tqdm(total=config.n_updates, initial=start_update, unit="upd", dynamic_ncols=True,
+                   desc=f"{args.preset}{'' if config.comm else ' (naive)'}")
+    t_start = time.perf_counter()
+    wall_prev = sum(r["wall_s"] for r in rows)
+    while int(runner.update) < config.n_updates:
+        remaining = config.n_updates - int(runner.update)
+        fn = chunk if remaining >= config.chunk_updates else last_chunk
+        t0 = time.perf_counter()
+        runner, metrics = fn(runner, hp)
+        metrics = jax.device_get(metrics)
+        wall = time.perf_counter() - t0
+        n_done = int(runner.update)
+        n_chunk = len(metrics["final_bound"])
+        row = dict(update_end=n_done, updates=n_chunk, wall_s=wall,
+                   env_steps=n_done * config.env_steps_per_update,
+                   env_steps_per_s=n_chunk * config.env_steps_per_update / wall,
+                   **{k: np.asarray(v).tolist() for k, v in metrics.items()})
+        rows.append(row)
+        _write_metrics(metrics_path, rows)
+        manager.save(n_done, args=__import__("orbax.checkpoint", fromlist=["args"]).args.StandardSave(runner))
+        manager.wait_until_finished()
+        if bar is not None:
+            bar.update(n_chunk)
+            bar.set_postfix({"env-steps/s": f"{row['env_steps_per_s']:,.0f}",
+                             "bound": f"{np.mean(metrics['final_bound']):.2f} m",
+                             "return": f"{np.mean(metrics['episode_return']):.1f}"})
+    if bar is not None:
+        bar.close()
+    train_wall = wall_prev + time.perf_counter() - t_start
+
+    # EVALUATION on fixed starts: trained (greedy), random policy, initial geometry.
+    t0 = time.perf_counter()
+    traj, rand = evaluate(config, runner.params)
+    init_b = traj.prev_bounds[0]
+    final_b = np.asarray(traj.bounds[-1])
+    summary = dict(
+        final_bound_m=float(final_b.mean()),
+        final_bound_std_m=float(final_b.std()),
+        final_bound_median_m=float(np.median(final_b)),
+        random_bound_m=float(np.asarray(rand.bounds[-1]).mean()),
+        initial_bound_m=float(np.asarray(init_b).mean()),
+        final_stations_in_low_snr=float(np.asarray(traj.in_low_snr[-1]).mean()),
+        params_digest=params_digest(runner.params),
+        wall_time_s=train_wall,
+        eval_wall_s=time.perf_counter() - t0,
+        env_steps=int(runner.update) * config.env_steps_per_update,
+        updates=int(runner.update),
+        eval_episodes=config.eval_episodes,
+        device=str(jax.devices()[0]),
+        config=cfg_json,
+    )
+    tmp = os.path.join(out, "summary.json.tmp")
+    with open(tmp, "w") as f:
+        json.dump(summary, f, indent=2)
+    os.replace(tmp, os.path.join(out, "summary.json"))
+    np.savez_compressed(os.path.join(out, "eval_trajectories.npz"), stations=np.asarray(traj.stations[:, :16]),
+                        bounds=np.asarray(traj.bounds), random_bounds=np.asarray(rand.bounds))
+    plot_learning_curve(os.path.join(out, "learning_curve.png"), rows,
+                        f"{args.preset} preset, seed {args.seed}, {'with messages' if config.comm else 'naive'}")
+    return summary
+
+
+def train_main(argv=None) -> int:
+    import tyro
+    try:
+        args = tyro.cli(Args, args=argv)
+    except SystemExit as e:
+        return int(e.code) if isinstance(e.code, int) else 2
+    try:
+        summary = run(args)
+    except (UsageError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"final bound {summary['final_bound_m']:.3f} m (random policy {summary['random_bound_m']:.3f} m, "
+          f"initial {summary['initial_bound_m']:.3f} m) | {summary['env_steps']:,} env steps in "
+          f"{summary['wall_time_s']:.0f} s | digest {summary['params_digest'][:12]}")
+    print(f"wrote {os.path.join(args.out, 'summary.json')}, learning_curve.png, metrics.jsonl, checkpoints/")
+    return 0
