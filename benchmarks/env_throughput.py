@@ -2,7 +2,9 @@
 
     python -m benchmarks.env_throughput [--n-envs 1024 4096] [--steps 100]
 
-One env-step = one step of one episode (all L stations move, observe, and get the reward).
+One env-step = one step of one episode (all L stations move, sense, observe, the central
+station refines its DPD estimate, and the reward is computed). Observations are consumed so
+that XLA cannot drop them as dead code.
 """
 
 from __future__ import annotations
@@ -27,7 +29,8 @@ def make_rollout(env, params, n_envs: int, steps: int):
             a = jax.random.randint(ka, (n_envs, env.config.n_stations), 0, env.config.n_actions)
             obs, state, r, done, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
                 jax.random.split(ks, n_envs), state, a, params)
-            return state, r.mean()
+            # Consume the observations and the DPD estimate too, or XLA drops them as dead code.
+            return state, r.mean() + 0.0 * (obs.central.sum() + obs.agents.sum() + state.estimate.sum())
 
         return jax.lax.scan(body, state, jax.random.split(key, steps))[1]
 

@@ -29,8 +29,8 @@ class Args:
 
     out: str
     """run directory (created; checkpoints, metrics, summary and plots go here)"""
-    preset: Literal["smoke", "paper"] = "paper"
-    """training preset: smoke (seconds) or paper (the paper's scenario, minutes)"""
+    preset: Literal["smoke", "paper", "test"] = "paper"
+    """training preset: smoke (a minute), paper (the paper's scenario, ~10 minutes), test (seconds)"""
     seed: int = 0
     """PRNG seed of the run"""
     resume: bool = False
@@ -70,7 +70,8 @@ def _jsonable(x):
 
 def _manager(directory: str):
     import orbax.checkpoint as ocp
-    options = ocp.CheckpointManagerOptions(max_to_keep=3, create=True, enable_async_checkpointing=False)
+    options = ocp.CheckpointManagerOptions(max_to_keep=3, create=True, enable_async_checkpointing=False,
+                                           cleanup_tmp_directories=True)
     return ocp.CheckpointManager(os.path.abspath(directory), options=options)
 
 
@@ -84,7 +85,11 @@ def restore_latest(manager, abstract_state):
         try:
             state = manager.restore(step, args=ocp.args.StandardRestore(abstract_state))
             if i:
-                warnings.warn(f"latest checkpoint(s) {steps[:i]} unreadable; resumed from step {step}")
+                warnings.warn(f"latest checkpoint(s) {steps[:i]} unreadable; resumed from step {step} "
+                              "and removed them")
+                for bad in steps[:i]:
+                    shutil.rmtree(os.path.join(str(manager.directory), str(bad)), ignore_errors=True)
+                manager.reload()
             return step, state
         except Exception as e:  # corrupt or partial checkpoint
             warnings.warn(f"checkpoint {step} unreadable ({type(e).__name__}: {str(e)[:120]}); trying older")

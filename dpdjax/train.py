@@ -131,6 +131,9 @@ PRESETS: Dict[str, TrainConfig] = {
     # Small and fast: finishes in well under 90 s on 2 cores, compile included.
     "smoke": TrainConfig(env=EnvConfig(t_max=30), n_envs=64, n_updates=60, n_epochs=2, n_minibatches=2,
                          hidden=32, message_dim=4, chunk_updates=15, eval_episodes=256),
+    # Seconds of compute, for tests of the CLI's checkpointing and resume.
+    "test": TrainConfig(env=EnvConfig(t_max=8), n_envs=16, n_updates=6, n_epochs=1, n_minibatches=2,
+                        hidden=16, message_dim=2, chunk_updates=2, eval_episodes=32),
     # The paper's scenario: 3 stations, t_max 100, the default world. ~10 minutes on 2 cores.
     "paper": TrainConfig(env=EnvConfig(n_stations=3, t_max=100), n_envs=128, n_updates=300, n_epochs=2,
                          n_minibatches=2, hidden=64, message_dim=8, chunk_updates=25, eval_episodes=256),

@@ -18,13 +18,14 @@ def test_eq15_matches_slepian_bangs_and_closed_form(x64):
     keys = jax.random.split(jax.random.PRNGKey(20), 24)
     worst_eq15, worst_closed = 0.0, 0.0
     seen = set()
+    three_ways = jax.jit(lambda sc: (crlb_fim(sc), crlb(sc), crlb_closed_form(sc)))  # one compile per shape
     for k in keys:
         sc = random_scene(k)
         seen.add((sc.n_stations, sc.n_elements))
-        ref = crlb_fim(sc)
+        ref, eq15, closed = three_ways(sc)
         assert ref.dtype == jnp.float64
-        worst_eq15 = max(worst_eq15, rel(crlb(sc), ref))
-        worst_closed = max(worst_closed, rel(crlb_closed_form(sc), ref))
+        worst_eq15 = max(worst_eq15, rel(eq15, ref))
+        worst_closed = max(worst_closed, rel(closed, ref))
     assert len(seen) > 5  # the sweep really covers several (L, M)
     assert worst_eq15 <= 1e-6, worst_eq15
     assert worst_closed <= 1e-6, worst_closed

@@ -1,0 +1,87 @@
+"""Crash safety of the training CLI: SIGKILL and resume, corrupt checkpoints, config mismatch."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+CMD = [sys.executable, "-m", "dpdjax.train", "--preset", "test", "--no-progress"]
+ENV = dict(os.environ, PYTHONPATH=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def _run(args, **kw):
+    return subprocess.run(CMD + args, env=ENV, capture_output=True, text=True, timeout=300, **kw)
+
+
+def _digest(out):
+    with open(os.path.join(out, "summary.json")) as f:
+        return json.load(f)["params_digest"]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("ref") / "run")
+    p = _run(["--out", out, "--seed", "5"])
+    assert p.returncode == 0, p.stderr[-2000:]
+    return out
+
+
+def _steps(out):
+    d = os.path.join(out, "checkpoints")
+    return sorted(int(x) for x in os.listdir(d) if x.isdigit()) if os.path.isdir(d) else []
+
+
+def test_sigkill_then_resume_matches_an_uninterrupted_run(reference, tmp_path):
+    out = str(tmp_path / "killed")
+    proc = subprocess.Popen(CMD + ["--out", out, "--seed", "5"], env=ENV, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while time.time() < deadline and not _steps(out):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)  # mid-run: after the first chunk's checkpoint
+    proc.wait()
+    assert _steps(out), "no checkpoint was written before the kill"
+    assert not os.path.exists(os.path.join(out, "summary.json"))
+    p = _run(["--out", out, "--seed", "5", "--resume"])
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert _digest(out) == _digest(reference)
+    rows = [json.loads(l) for l in open(os.path.join(out, "metrics.jsonl"))]
+    assert [r["update_end"] for r in rows] == [2, 4, 6]
+
+
+def test_corrupt_latest_checkpoint_falls_back_to_the_previous(reference, tmp_path):
+    out = str(tmp_path / "corrupt")
+    shutil.copytree(reference, out)
+    steps = _steps(out)
+    assert len(steps) >= 2
+    latest = os.path.join(out, "checkpoints", str(steps[-1]))
+    for root, _, files in os.walk(latest):
+        for f in files:
+            with open(os.path.join(root, f), "wb") as fh:
+                fh.write(b"garbage")
+    p = _run(["--out", out, "--seed", "5", "--resume"])
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "unreadable" in p.stderr
+    assert _digest(out) == _digest(reference)  # redone from the previous checkpoint, same result
+
+
+def test_resume_with_another_config_is_refused(reference, tmp_path):
+    out = str(tmp_path / "other")
+    shutil.copytree(reference, out)
+    p = _run(["--out", out, "--seed", "5", "--resume", "--no-comm"])
+    assert p.returncode == 2
+    assert "another config" in p.stderr and "Traceback" not in p.stderr
+    p = _run(["--out", out, "--seed", "6", "--resume"])
+    assert p.returncode == 2 and "seed" in p.stderr
+
+
+def test_no_checkpoint_to_resume_is_a_clear_error(tmp_path):
+    out = str(tmp_path / "empty")
+    os.makedirs(out)
+    p = _run(["--out", out, "--resume"])
+    assert p.returncode == 2 and "nothing to resume" in p.stderr and "Traceback" not in p.stderr
