@@ -262,9 +262,9 @@ def run(args: Args) -> dict:
 
 
 def train_main(argv=None) -> int:
-    import tyro
+    from dpdjax.cliutil import parse
     try:
-        args = tyro.cli(Args, args=argv)
+        args = parse(Args, argv)
     except SystemExit as e:
         return int(e.code) if isinstance(e.code, int) else 2
     try:

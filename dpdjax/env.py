@@ -151,15 +151,16 @@ def action_displacements(config: EnvConfig) -> Array:
     return jnp.concatenate([jnp.zeros((1, 2)), moves], 0)
 
 
-def known_scenario(world: World, stations: Array, noise_hat: Array) -> Scenario:
+def known_scenario(world: World, stations: Array, noise_hat: Array, unknown: float = 0.0) -> Scenario:
     """What the stations know: geometry, array axes, waveform and their own noise estimates.
 
-    The emitter and the gains are set to NaN so any use of them would poison the output.
+    The emitter and the gains are unknown: they are filled with ``unknown`` (the tests pass
+    NaN, so any use of them would poison the observations).
     """
     L = stations.shape[0]
     return Scenario(stations=stations, array_angles=world.array_angles(stations),
-                    emitter=jnp.full((2,), jnp.nan, stations.dtype), freqs=world.freqs,
-                    waveform=world.waveform, gains=jnp.full((L,), jnp.nan, world.waveform.dtype),
+                    emitter=jnp.full((2,), unknown, stations.dtype), freqs=world.freqs,
+                    waveform=world.waveform, gains=jnp.full((L,), unknown, world.waveform.dtype),
                     noise_var=noise_hat, carrier_hz=world.carrier_hz, n_elements=world.n_elements)
 
 

@@ -90,18 +90,20 @@ def test_observations_use_nothing_of_the_emitter_or_noise_field():
     world = World.default()
     stations = jnp.array([[3000.0, 1000.0], [-2500.0, 2000.0], [100.0, -4000.0]])
     u, nh = sample_statistic(jax.random.PRNGKey(0), world.scenario(stations))
-    known = known_scenario(world, stations, nh)
+    known = known_scenario(world, stations, nh, unknown=jnp.nan)
     assert np.all(np.isnan(np.asarray(known.emitter))) and np.all(np.isnan(np.asarray(known.gains)))
     feats = agent_features(u, known, jnp.array(3), t_max=CFG.t_max, half_extent=world.half_extent)
     assert np.all(np.isfinite(np.asarray(feats)))
     # Same signal statistic, a different world (other emitter and noise field): same features.
     other = World.random(jax.random.PRNGKey(9), random_emitter=True)
-    feats_other = agent_features(u, known_scenario(other, stations, nh), jnp.array(3),
+    feats_other = agent_features(u, known_scenario(other, stations, nh, unknown=jnp.nan), jnp.array(3),
                                  t_max=CFG.t_max, half_extent=other.half_extent)
     np.testing.assert_allclose(feats, feats_other, rtol=1e-6)
-    # The whole env observation, from a world whose field is swapped but signals reproduced:
-    obs, state = env.reset(jax.random.PRNGKey(1), EnvParams(world=world))
-    assert np.all(np.isfinite(np.asarray(obs.central)))
+    # The DPD estimate of the central station uses the same knowledge: NaN-poisoned, still finite.
+    from dpdjax.estimator import estimate_from_statistic, refine
+    h = world.half_extent
+    p0 = estimate_from_statistic(u, known, bounds=((-h, h), (-h, h)), resolution=200.0)
+    assert np.all(np.isfinite(np.asarray(p0))) and np.all(np.isfinite(np.asarray(refine(u, known, p0, n_iter=1))))
 
 
 def test_sampled_statistic_matches_synthesized_in_distribution(x64):

@@ -85,3 +85,31 @@ def test_no_checkpoint_to_resume_is_a_clear_error(tmp_path):
     os.makedirs(out)
     p = _run(["--out", out, "--resume"])
     assert p.returncode == 2 and "nothing to resume" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_all_checkpoints_corrupt_is_a_clear_error(reference, tmp_path, capsys):
+    from dpdjax.cli import train_main
+    out = str(tmp_path / "allbad")
+    shutil.copytree(reference, out)
+    for step in _steps(out):
+        for root, _, files in os.walk(os.path.join(out, "checkpoints", str(step))):
+            for f in files:
+                with open(os.path.join(root, f), "wb") as fh:
+                    fh.write(b"garbage")
+    with pytest.warns(UserWarning, match="unreadable"):
+        assert train_main(["--preset", "test", "--out", out, "--seed", "5", "--resume", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "no readable checkpoint" in err
+
+
+@pytest.mark.parametrize("argv, expect", [
+    (["--preset", "nope", "--out", "x"], "preset"),
+    (["--seed", "abc", "--out", "x"], "seed"),
+    (["--bogus", "1", "--out", "x"], "bogus"),
+    (["--preset", "smoke"], "out"),
+])
+def test_bad_flags_give_one_line_errors(argv, expect, capsys):
+    from dpdjax.cli import train_main
+    assert train_main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and expect in err and "\n" not in err and "Traceback" not in err

@@ -17,7 +17,7 @@ from typing import Literal
 
 import jax
 import numpy as np
-import tyro
+from dpdjax.cliutil import parse
 
 from dpdjax.baselines import (bound_of, feasible_uniform, circle_geometry, optimize_ga, optimize_geometry, optimize_pso,
                               random_geometry)
@@ -81,7 +81,10 @@ def run(args: Args) -> dict:
 
 def main(argv=None) -> int:
     try:
-        args = tyro.cli(Args, args=argv)
+        args = parse(Args, argv)
+    except SystemExit as e:
+        return int(e.code) if isinstance(e.code, int) else 2
+    try:
         os.makedirs(args.out, exist_ok=True)
         result = run(args)
     except (ValueError, OSError) as e:
