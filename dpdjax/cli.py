@@ -145,6 +145,8 @@ def plot_learning_curve(path: str, rows, title: str):
 
 
 def run(args: Args) -> dict:
+    import orbax.checkpoint as ocp
+
     from dpdjax.train import PRESETS, HParams, evaluate, init_runner, make_chunk, make_learner
 
     if args.preset not in PRESETS:
@@ -218,7 +220,7 @@ def run(args: Args) -> dict:
                    **{k: np.asarray(v).tolist() for k, v in metrics.items()})
         rows.append(row)
         _write_metrics(metrics_path, rows)
-        manager.save(n_done, args=__import__("orbax.checkpoint", fromlist=["args"]).args.StandardSave(runner))
+        manager.save(n_done, args=ocp.args.StandardSave(runner))  # atomic: tmp dir, then rename
         manager.wait_until_finished()
         if bar is not None:
             bar.update(n_chunk)

@@ -89,3 +89,21 @@ def test_float32_estimate_is_accurate():
     p = estimate(mean_signal(sc), sc, bounds=MAP)
     assert p.dtype == jnp.float32
     assert float(jnp.linalg.norm(p - sc.emitter)) < 0.05
+
+
+def test_fft_delay_table_matches_the_direct_sum():
+    """The FFT-tabulated eq. 14 (the grid-search default) agrees with the direct sum."""
+    from dpdjax.estimator import cost_from_statistic
+    sc = make_scenario(stations=jnp.array([[2000.0, 0.0], [0.0, 2500.0], [-1800.0, -1800.0]]),
+                       emitter=jnp.array([300.0, 200.0]), noise_var=jnp.array([1.0, 2.0, 0.5]))
+    z = synthesize(jax.random.PRNGKey(6), sc)
+    u = dpd_statistic(z, sc)
+    pts, _ = grid_points(MAP, 150.0)
+    direct = np.asarray(cost_from_statistic(u, sc, pts, method="direct"))
+    fft = np.asarray(cost_from_statistic(u, sc, pts, method="fft"))
+    assert np.max(np.abs(fft - direct)) <= 0.01 * direct.max()
+    assert np.argmax(fft) == np.argmax(direct)
+    np.testing.assert_allclose(estimate(z, sc, bounds=MAP, method="fft"), estimate(z, sc, bounds=MAP, method="direct"),
+                               atol=1e-3)
+    with pytest.raises(ValueError, match="^method"):
+        cost_from_statistic(u, sc, pts, method="nope")
