@@ -44,7 +44,7 @@ def main():
                               in_low_snr=[s["final_stations_in_low_snr"] for s in seeds.values()],
                               wall_s=[s["wall_time_s"] for s in seeds.values()],
                               digests=[s["params_digest"][:12] for s in seeds.values()])
-    print("| variant | seeds | final bound (m), per seed | mean ± std | / oracle | stations in low-SNR | train wall (s) |")
+    print("| variant | seeds | final bound (m), per seed | mean ± std | / oracle | fraction of stations in low-SNR | train wall (s) |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for v, t in table.items():
         print(f"| {'with messages' if v == 'comm' else 'naive'} | {t['seeds']} | "
