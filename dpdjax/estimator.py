@@ -88,17 +88,21 @@ def cost_from_statistic(u: Array, scenario: Scenario, points: Array, method: str
     return _cost_weighted(y, scenario, points)
 
 
-def _cost_weighted(y: Array, scenario: Scenario, points: Array) -> Array:
+def _ranges_and_steering(scenario: Scenario, points: Array) -> Tuple[Array, Array]:
+    """Ranges r [G, L] m and conj(a_l(p)) [G, L, M] for candidate points [G, 2] (safe at r = 0)."""
     diff = points[:, None, :] - scenario.stations[None, :, :]  # [G, L, 2]
     sq = jnp.sum(diff * diff, axis=-1)
-    r = jnp.sqrt(jnp.where(sq > 0, sq, 1.0))
-    r = jnp.where(sq > 0, r, 0.0)
-    r_div = jnp.where(sq > 0, r, 1.0)
+    pos = sq > 0
+    r = jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
     axis = jnp.stack([jnp.cos(scenario.array_angles), jnp.sin(scenario.array_angles)], -1)  # [L, 2]
-    cos_theta = jnp.where(sq > 0, jnp.sum(diff * axis[None], -1) / r_div, 0.0)  # [G, L]
+    cos_theta = jnp.where(pos, jnp.sum(diff * axis[None], -1) / jnp.where(pos, r, 1.0), 0.0)  # [G, L]
     d = jnp.asarray(element_offsets(scenario.n_elements, scenario.carrier_hz), dtype=r.dtype)
-    kappa = wavenumber(scenario.carrier_hz)
-    steer_conj = jnp.exp(-1j * kappa * cos_theta[..., None] * d)  # conj(a_l(p)) [G, L, M]
+    steer_conj = jnp.exp(-1j * wavenumber(scenario.carrier_hz) * cos_theta[..., None] * d)  # [G, L, M]
+    return r, steer_conj
+
+
+def _cost_weighted(y: Array, scenario: Scenario, points: Array) -> Array:
+    r, steer_conj = _ranges_and_steering(scenario, points)
     delay = r / SPEED_OF_LIGHT
     phase = jnp.exp(1j * 2 * jnp.pi * delay[..., None] * scenario.freqs)  # exp(+i w_j tau) [G, L, J]
     t = jnp.einsum("glm,ljm->glj", steer_conj, y)
@@ -127,14 +131,7 @@ def _cost_weighted_fft(y: Array, scenario: Scenario, points: Array, oversample: 
     table = delay_table(y, scenario, oversample)  # [L, N, M]
     L, n, M = table.shape
     df = scenario.freqs[1] - scenario.freqs[0] if scenario.n_bins > 1 else jnp.asarray(1.0, points.dtype)
-    diff = points[:, None, :] - scenario.stations[None, :, :]  # [G, L, 2]
-    sq = jnp.sum(diff * diff, axis=-1)
-    pos = sq > 0
-    r = jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
-    axis = jnp.stack([jnp.cos(scenario.array_angles), jnp.sin(scenario.array_angles)], -1)
-    cos_theta = jnp.where(pos, jnp.sum(diff * axis[None], -1) / jnp.where(pos, r, 1.0), 0.0)
-    d = jnp.asarray(element_offsets(scenario.n_elements, scenario.carrier_hz), dtype=r.dtype)
-    steer_conj = jnp.exp(-1j * wavenumber(scenario.carrier_hz) * cos_theta[..., None] * d)  # [G, L, M]
+    r, steer_conj = _ranges_and_steering(scenario, points)
     x = jnp.mod(r / SPEED_OF_LIGHT * df * n, n)  # fractional table index [G, L]
     i0 = jnp.floor(x).astype(jnp.int32)
     frac = (x - i0)[..., None]
