@@ -224,42 +224,42 @@ class LocationEnv:
         """r = -log10(min(bound, cap) / 1 m)."""
         return -jnp.log10(jnp.minimum(bound, self.config.bound_cap))
 
-    def _sense(self, key: Array, world: World, stations: Array):
-        u, noise_hat = sample_statistic(key, world.scenario(stations))
-        return u, known_scenario(world, stations, noise_hat)
+    def _sense(self, key: Array, world: World, truth: Scenario):
+        """Sample what the stations intercept in the true scenario, and what they know."""
+        u, noise_hat = sample_statistic(key, truth)
+        return u, known_scenario(world, truth.stations, noise_hat)
 
     def _observe(self, u, known, t, estimate, world) -> Observation:
         feats = agent_features(u, known, t, t_max=self.config.t_max, half_extent=world.half_extent)
         central = jnp.concatenate([feats.ravel(), estimate / world.half_extent])
         return Observation(agents=feats, central=central)
 
-    def _bound(self, world: World, stations: Array) -> Array:
-        return error_bound(world.scenario(stations))
-
     # -- API ---------------------------------------------------------------------------
     def reset(self, key: Array, params: EnvParams) -> Tuple[Observation, EnvState]:
         world = params.world
         k_start, k_sense = jax.random.split(key)
         stations = self.sample_starts(k_start, world)
-        u, known = self._sense(k_sense, world, stations)
+        truth = world.scenario(stations)  # built once: signals and reward share it
+        u, known = self._sense(k_sense, world, truth)
         h = world.half_extent
         estimate = estimate_from_statistic(u, known, bounds=((-h, h), (-h, h)),
                                            resolution=self.config.reset_resolution, n_refine=6)
         t = jnp.zeros((), jnp.int32)
-        state = EnvState(stations=stations, estimate=estimate, t=t, bound=self._bound(world, stations))
+        state = EnvState(stations=stations, estimate=estimate, t=t, bound=error_bound(truth))
         return self._observe(u, known, t, estimate, world), state
 
     def step(self, key: Array, state: EnvState, actions: Array, params: EnvParams
              ) -> Tuple[Observation, EnvState, Array, Array, Dict[str, Array]]:
         world = params.world
         stations = self.move(state.stations, actions, world)
-        u, known = self._sense(key, world, stations)
+        truth = world.scenario(stations)
+        u, known = self._sense(key, world, truth)
         h = world.half_extent
         estimate = refine(u, known, state.estimate, radius=200.0, n_iter=self.config.n_track,
                           bounds=((-h, h), (-h, h)))
         estimate = jnp.where(jnp.all(jnp.isfinite(estimate)), estimate, state.estimate)
         t = state.t + 1
-        bound = self._bound(world, stations)
+        bound = error_bound(truth)
         new_state = EnvState(stations=stations, estimate=estimate, t=t, bound=bound)
         obs = self._observe(u, known, t, estimate, world)
         done = t >= self.config.t_max

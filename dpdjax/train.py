@@ -274,12 +274,16 @@ def forward_sequence(learner: Learner, params, traj: Trajectory):
 # ---------------------------------------------------------------------------------------
 # ROLLOUT
 # ---------------------------------------------------------------------------------------
+def broadcast_world(world: World, n: int) -> EnvParams:
+    """The same world for ``n`` environments (a leading batch axis on every leaf)."""
+    return EnvParams(world=jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), world))
+
+
 def sample_env_params(learner: Learner, key: Array, n: int) -> EnvParams:
     """Per-environment worlds: the default map, or random maps (``random_worlds``)."""
     if learner.config.random_worlds:
         return EnvParams(world=jax.vmap(lambda k: World.random(k))(jax.random.split(key, n)))
-    world = World.default()
-    return EnvParams(world=jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), world))
+    return broadcast_world(World.default(), n)
 
 
 SAMPLE, GREEDY, RANDOM = 0, 1, 2  # rollout modes
@@ -468,9 +472,7 @@ def make_train(config: TrainConfig):
 # EVALUATION
 # ---------------------------------------------------------------------------------------
 def eval_env_params(config: TrainConfig) -> EnvParams:
-    n = config.eval_episodes
-    world = World.default()
-    return EnvParams(world=jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), world))
+    return broadcast_world(World.default(), config.eval_episodes)
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
