@@ -96,6 +96,55 @@ def restore_latest(manager, abstract_state):
     raise UsageError(f"--resume: no readable checkpoint in {manager.directory} (tried {steps})")
 
 
+def config_from_dict(d: dict):
+    """Rebuild a :class:`~dpdjax.train.TrainConfig` from its ``dataclasses.asdict`` form
+    (as stored under ``"train"`` in DIR/config.json)."""
+    from dpdjax.env import EnvConfig
+    from dpdjax.train import TrainConfig
+    env = dict(d["env"])
+    env["distances"] = tuple(env["distances"])
+    return TrainConfig(**dict(d, env=EnvConfig(**env)))
+
+
+def load_run(directory: str, step: Optional[int] = None):
+    """Load a training run written by ``python -m dpdjax.train``.
+
+    Args:
+      directory: the run's ``--out`` directory.
+      step: the checkpoint (update count) to load; default the latest readable one.
+
+    Returns:
+      (config, runner, meta): the :class:`~dpdjax.train.TrainConfig`, the restored
+      :class:`~dpdjax.train.RunnerState` (``runner.params`` are the networks' parameters) and
+      a dict with ``step``, ``seed``, ``preset``, ``comm`` and the metrics rows read so far.
+
+    Example:
+      >>> config, runner, meta = load_run("runs/paper")
+      >>> traj, rand = evaluate(config, runner.params)
+    """
+    import orbax.checkpoint as ocp
+
+    from dpdjax.train import HParams, init_runner, make_learner
+
+    cfg_path = os.path.join(directory, "config.json")
+    if not os.path.exists(cfg_path):
+        raise UsageError(f"run directory: {cfg_path} not found")
+    with open(cfg_path) as f:
+        saved = json.load(f)
+    config = config_from_dict(saved["train"])
+    abstract = init_runner(make_learner(config), jax.random.PRNGKey(saved["seed"]), HParams())
+    manager = _manager(os.path.join(directory, "checkpoints"))
+    if step is None:
+        step, runner = restore_latest(manager, abstract)
+    else:
+        if step not in manager.all_steps():
+            raise UsageError(f"step: no checkpoint {step} in {directory} (have {sorted(manager.all_steps())})")
+        runner = manager.restore(step, args=ocp.args.StandardRestore(abstract))
+    rows = _read_metrics(os.path.join(directory, "metrics.jsonl"), step)
+    return config, runner, dict(step=step, seed=saved["seed"], preset=saved["preset"], comm=saved["comm"],
+                                metrics=rows)
+
+
 def _read_metrics(path: str, max_update: int):
     rows = []
     if os.path.exists(path):

@@ -476,16 +476,25 @@ def eval_env_params(config: TrainConfig) -> EnvParams:
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
-def evaluate(config: TrainConfig, params) -> Tuple[Trajectory, Trajectory]:
+def evaluate(config: TrainConfig, params, env_params: EnvParams | None = None,
+             key: Array | None = None) -> Tuple[Trajectory, Trajectory]:
     """Roll out the trained policy (greedy) and the uniform random policy on the fixed
     evaluation starts (key ``eval_seed``, default world, the same starts and noise for both).
 
     One compiled rollout, mapped over the two modes. The starts' bounds are
     ``traj.prev_bounds[0]``. Returns (greedy trajectory, random trajectory).
+
+    Args:
+      env_params: the worlds to evaluate on, one per episode (a leading axis of size
+        ``config.eval_episodes`` on every leaf, e.g. held-out ``World.random`` maps);
+        default: the default world.
+      key: the starts' and noise key; default ``PRNGKey(config.eval_seed)``.
     """
     learner = make_learner(config)
-    run = lambda mode: rollout(learner, params, jax.random.PRNGKey(config.eval_seed),
-                               n_envs=config.eval_episodes, mode=mode, env_params=eval_env_params(config))
+    env_params = eval_env_params(config) if env_params is None else env_params
+    key = jax.random.PRNGKey(config.eval_seed) if key is None else key
+    run = lambda mode: rollout(learner, params, key, n_envs=config.eval_episodes, mode=mode,
+                               env_params=env_params)
     both = jax.lax.map(run, jnp.array([GREEDY, RANDOM]))
     return jax.tree.map(lambda x: x[0], both), jax.tree.map(lambda x: x[1], both)
 
