@@ -29,8 +29,9 @@ class Args:
 
     out: str
     """run directory (created; checkpoints, metrics, summary and plots go here)"""
-    preset: Literal["smoke", "paper", "test"] = "paper"
-    """training preset: smoke (a minute), paper (the paper's scenario, ~10 minutes), test (seconds)"""
+    preset: Literal["smoke", "paper", "paper_random", "test"] = "paper"
+    """training preset: smoke (a minute), paper (the paper's scenario, ~10 minutes), paper_random (the
+    paper's scenario on random maps with a random emitter), test (seconds)"""
     seed: int = 0
     """PRNG seed of the run"""
     resume: bool = False
@@ -41,6 +42,8 @@ class Args:
     """override the preset's number of updates"""
     progress: bool = True
     """show a progress bar"""
+    devices: Optional[int] = None
+    """split the episodes over this many devices with jax.sharding (default: all visible devices)"""
 
 
 class UsageError(Exception):
@@ -234,9 +237,14 @@ def run(args: Args) -> dict:
         json.dump(cfg_json, f, indent=2)
     os.replace(tmp, cfg_path)
 
+    from dpdjax.sharding import episode_mesh, replicate
+    n_dev = jax.device_count() if args.devices is None else args.devices
+    if not 1 <= n_dev <= jax.device_count():
+        raise UsageError(f"--devices: must be in [1, {jax.device_count()}], got {n_dev}")
+    mesh = episode_mesh(n_dev) if n_dev > 1 else None
     hp = HParams()
-    learner = make_learner(config)
-    runner = init_runner(learner, jax.random.PRNGKey(args.seed), hp)
+    learner = make_learner(config, mesh)
+    runner = replicate(init_runner(learner, jax.random.PRNGKey(args.seed), hp), mesh)
     manager = _manager(ckpt_dir)
     rows = []
     if args.resume:
@@ -244,9 +252,9 @@ def run(args: Args) -> dict:
         rows = _read_metrics(metrics_path, step)
     start_update = int(runner.update)
 
-    chunk = make_chunk(config, config.chunk_updates)
+    chunk = make_chunk(config, config.chunk_updates, mesh)
     last = config.n_updates % config.chunk_updates
-    last_chunk = make_chunk(config, last) if last else chunk
+    last_chunk = make_chunk(config, last, mesh) if last else chunk
     bar = None
     if args.progress:
         from tqdm import tqdm
@@ -282,7 +290,7 @@ def run(args: Args) -> dict:
 
     # EVALUATION on fixed starts: trained (greedy), random policy, initial geometry.
     t0 = time.perf_counter()
-    traj, rand = evaluate(config, runner.params)
+    traj, rand = evaluate(config, runner.params, mesh=mesh)
     init_b = traj.prev_bounds[0]
     final_b = np.asarray(traj.bounds[-1])
     summary = dict(
@@ -299,6 +307,7 @@ def run(args: Args) -> dict:
         updates=int(runner.update),
         eval_episodes=config.eval_episodes,
         device=str(jax.devices()[0]),
+        n_devices=n_dev,
         config=cfg_json,
     )
     tmp = os.path.join(out, "summary.json.tmp")

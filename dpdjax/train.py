@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
+from jax.sharding import Mesh
 
 from dpdjax.agents.losses import counterfactual_advantage, lambda_returns, policy_loss, td_loss
 from dpdjax.agents.messaging import gaussian_kl, message_size, sample_message
@@ -32,6 +33,7 @@ from dpdjax.agents.mixer import vdn_mix
 from dpdjax.agents.networks import AgentNetworks, make_networks
 from dpdjax.env import EnvConfig, EnvParams, LocationEnv, Observation
 from dpdjax.physics import World
+from dpdjax.sharding import check_divisible, shard_episodes
 
 Array = jax.Array
 
@@ -82,7 +84,11 @@ class TrainConfig:
       comm: send the central station's message (False: the paper's naive agents).
       chunk_updates: updates per jitted chunk (one checkpoint per chunk).
       eval_episodes: evaluation starts for the summary (fixed key ``eval_seed``).
-      random_worlds: draw a random map per environment each update (``World.random``).
+      random_worlds: draw a random map per environment each update (``World.random``);
+        evaluation then runs on held-out random maps (keys from ``eval_seed``).
+      random_emitter: with ``random_worlds``, the emitter is uniform in the central half of
+        each map (only the central station's DPD estimate reveals it).
+      n_regions: low-SNR bumps per random map.
       shaping: learn from the potential-shaped reward (see :func:`shaped_rewards`).
       advantage: "eq25", the paper's A_i = Q_i(a_i) - E_pi Q_i; or "gae", the TD(lambda)
         return minus E_pi Q_tot, shared by all stations (a lower-variance team advantage).
@@ -100,6 +106,8 @@ class TrainConfig:
     eval_episodes: int = 256
     eval_seed: int = 12345
     random_worlds: bool = False
+    random_emitter: bool = False
+    n_regions: int = 8
     advantage: str = "eq25_lambda"
     shaping: bool = True
 
@@ -107,7 +115,7 @@ class TrainConfig:
         def bad(field, msg):
             raise ValueError(f"{field}: {msg}")
         for name in ("n_envs", "n_updates", "n_epochs", "n_minibatches", "hidden", "message_dim",
-                     "chunk_updates", "eval_episodes"):
+                     "chunk_updates", "eval_episodes", "n_regions"):
             v = getattr(self, name)
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
                 bad(name, f"must be an integer >= 1, got {v!r}")
@@ -115,6 +123,8 @@ class TrainConfig:
             bad("n_minibatches", f"must divide n_envs = {self.n_envs}, got {self.n_minibatches}")
         if self.advantage not in ("eq25", "eq25_lambda", "gae"):
             bad("advantage", f"must be 'eq25', 'eq25_lambda' or 'gae', got {self.advantage!r}")
+        if self.random_emitter and not self.random_worlds:
+            bad("random_emitter", "needs random_worlds=True")
         if not isinstance(self.env, EnvConfig):
             bad("env", f"must be an EnvConfig, got {type(self.env).__name__}")
 
@@ -138,6 +148,10 @@ PRESETS: Dict[str, TrainConfig] = {
     "paper": TrainConfig(env=EnvConfig(n_stations=3, t_max=100), n_envs=128, n_updates=300, n_epochs=2,
                          n_minibatches=2, hidden=64, message_dim=8, chunk_updates=25, eval_episodes=256),
 }
+# The paper's scenario on a distribution of maps: a random emitter position and random low-SNR
+# regions per episode, evaluated on held-out maps. Vice stations learn where the emitter is only
+# from their own signals or the central station's message.
+PRESETS["paper_random"] = dataclasses.replace(PRESETS["paper"], random_worlds=True, random_emitter=True)
 
 
 # ---------------------------------------------------------------------------------------
@@ -180,17 +194,22 @@ class RunnerState:
 
 
 class Learner(NamedTuple):
-    """Static pieces assembled from a config (no arrays)."""
+    """Static pieces assembled from a config (no arrays). ``mesh``: split episodes over these
+    devices (:mod:`dpdjax.sharding`); None runs on the default device."""
 
     config: TrainConfig
     env: LocationEnv
     nets: AgentNetworks
+    mesh: Mesh | None = None
 
 
-def make_learner(config: TrainConfig) -> Learner:
+def make_learner(config: TrainConfig, mesh: Mesh | None = None) -> Learner:
+    check_divisible(config.n_envs, mesh, "n_envs")
+    check_divisible(config.n_envs // config.n_minibatches, mesh, "n_minibatches")
+    check_divisible(config.eval_episodes, mesh, "eval_episodes")
     env = LocationEnv(config.env)
     nets = make_networks(n_actions=config.env.n_actions, hidden=config.hidden, message_dim=config.message_dim)
-    return Learner(config=config, env=env, nets=nets)
+    return Learner(config=config, env=env, nets=nets, mesh=mesh)
 
 
 def make_optimizer(hp: HParams) -> optax.GradientTransformation:
@@ -281,8 +300,10 @@ def broadcast_world(world: World, n: int) -> EnvParams:
 
 def sample_env_params(learner: Learner, key: Array, n: int) -> EnvParams:
     """Per-environment worlds: the default map, or random maps (``random_worlds``)."""
-    if learner.config.random_worlds:
-        return EnvParams(world=jax.vmap(lambda k: World.random(k))(jax.random.split(key, n)))
+    cfg = learner.config
+    if cfg.random_worlds:
+        draw = lambda k: World.random(k, n_regions=cfg.n_regions, random_emitter=cfg.random_emitter)
+        return EnvParams(world=jax.vmap(draw)(jax.random.split(key, n)))
     return broadcast_world(World.default(), n)
 
 
@@ -303,11 +324,12 @@ def rollout(learner: Learner, params, key: Array, *, n_envs: int, mode=SAMPLE,
     k_world, k_reset, k_steps = jax.random.split(key, 3)
     if env_params is None:
         env_params = sample_env_params(learner, k_world, n_envs)
-    obs, state = jax.vmap(env.reset)(jax.random.split(k_reset, n_envs), env_params)
+    env_params = shard_episodes(env_params, learner.mesh)
+    obs, state = jax.vmap(env.reset)(shard_episodes(jax.random.split(k_reset, n_envs), learner.mesh), env_params)
     mode = jnp.asarray(mode)
 
     def body(c, k):
-        carry, obs, state, first = c
+        carry, obs, state, first = shard_episodes(c, learner.mesh)
         k_eps, k_act, k_env = jax.random.split(k, 3)
         eps = jnp.where(mode == SAMPLE, jax.random.normal(k_eps, (n_envs, d)), 0.0)
         carry, logits, _, _, _ = network_step(learner, params, carry, obs, first, eps, with_critic=False)
@@ -325,7 +347,7 @@ def rollout(learner: Learner, params, key: Array, *, n_envs: int, mode=SAMPLE,
 
     init = (init_carry(cfg, n_envs), obs, state, jnp.ones((n_envs,), bool))
     _, traj = jax.lax.scan(body, init, jax.random.split(k_steps, T))
-    return traj
+    return shard_episodes(traj, learner.mesh, axis=1)
 
 
 # ---------------------------------------------------------------------------------------
@@ -414,7 +436,8 @@ def update_step(learner: Learner, runner: RunnerState, hp: HParams) -> Tuple[Run
         def minibatch(carry, idx):
             params, opt_state = carry
             take = lambda x: jnp.take(x, idx, axis=1)
-            mtraj, mtargets = jax.tree.map(take, traj), jax.tree.map(take, targets)
+            mtraj, mtargets = shard_episodes((jax.tree.map(take, traj), jax.tree.map(take, targets)),
+                                             learner.mesh, axis=1)
             (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, learner, mtraj, mtargets, hp)
             updates, opt_state = opt.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), opt_state), aux
@@ -440,9 +463,10 @@ def init_runner(learner: Learner, key: Array, hp: HParams) -> RunnerState:
                        update=jnp.zeros((), jnp.int32))
 
 
-def make_chunk(config: TrainConfig, n_updates: int):
-    """A jitted ``chunk(runner, hp) -> (runner, metrics [n_updates])``: a scan over updates."""
-    learner = make_learner(config)
+def make_chunk(config: TrainConfig, n_updates: int, mesh: Mesh | None = None):
+    """A jitted ``chunk(runner, hp) -> (runner, metrics [n_updates])``: a scan over updates
+    (episodes split over ``mesh`` if given)."""
+    learner = make_learner(config, mesh)
 
     @jax.jit
     def chunk(runner: RunnerState, hp: HParams):
@@ -451,15 +475,16 @@ def make_chunk(config: TrainConfig, n_updates: int):
     return chunk
 
 
-def make_train(config: TrainConfig):
-    """Return a pure ``train(key, hparams=HParams()) -> (RunnerState, metrics [n_updates])``.
+def make_train(config: TrainConfig, mesh: Mesh | None = None):
+    """Return a pure ``train(key, hparams=HParams()) -> (RunnerState, metrics [n_updates])``
+    (episodes split over ``mesh`` if given).
 
     Jittable and vmappable over keys and hparams:
       >>> train = jax.jit(make_train(PRESETS["smoke"]))
       >>> runner, metrics = train(jax.random.PRNGKey(0), HParams())
       >>> seeds = jax.jit(jax.vmap(make_train(PRESETS["smoke"]), in_axes=(0, None)))
     """
-    learner = make_learner(config)
+    learner = make_learner(config, mesh)
 
     def train(key: Array, hparams: HParams = HParams()):
         runner = init_runner(learner, key, hparams)
@@ -472,12 +497,18 @@ def make_train(config: TrainConfig):
 # EVALUATION
 # ---------------------------------------------------------------------------------------
 def eval_env_params(config: TrainConfig) -> EnvParams:
+    """The evaluation worlds: the default world, or (``random_worlds``) held-out random maps
+    drawn from ``PRNGKey(eval_seed + 1)`` (training maps come from the runner's key chain)."""
+    if config.random_worlds:
+        draw = lambda k: World.random(k, n_regions=config.n_regions, random_emitter=config.random_emitter)
+        keys = jax.random.split(jax.random.PRNGKey(config.eval_seed + 1), config.eval_episodes)
+        return EnvParams(world=jax.vmap(draw)(keys))
     return broadcast_world(World.default(), config.eval_episodes)
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
+@functools.partial(jax.jit, static_argnames=("config", "mesh"))
 def evaluate(config: TrainConfig, params, env_params: EnvParams | None = None,
-             key: Array | None = None) -> Tuple[Trajectory, Trajectory]:
+             key: Array | None = None, mesh: Mesh | None = None) -> Tuple[Trajectory, Trajectory]:
     """Roll out the trained policy (greedy) and the uniform random policy on the fixed
     evaluation starts (key ``eval_seed``, default world, the same starts and noise for both).
 
@@ -489,8 +520,9 @@ def evaluate(config: TrainConfig, params, env_params: EnvParams | None = None,
         ``config.eval_episodes`` on every leaf, e.g. held-out ``World.random`` maps);
         default: the default world.
       key: the starts' and noise key; default ``PRNGKey(config.eval_seed)``.
+      mesh: split the episodes over these devices.
     """
-    learner = make_learner(config)
+    learner = make_learner(config, mesh)
     env_params = eval_env_params(config) if env_params is None else env_params
     key = jax.random.PRNGKey(config.eval_seed) if key is None else key
     run = lambda mode: rollout(learner, params, key, n_envs=config.eval_episodes, mode=mode,
