@@ -1,10 +1,22 @@
-"""Shared fixtures: float64 where a test checks physics to reference precision."""
+"""Shared fixtures: float64 where a test checks physics to reference precision.
 
-import jax
-import jax.numpy as jnp
-import pytest
+Compiled programs go to a persistent cache (``.jax_cache/`` at the repository root, or
+``$JAX_COMPILATION_CACHE_DIR``), shared by the test workers and the subprocesses they start
+(training CLI runs, notebooks): most of the suite's time is XLA compilation of the same few
+trainer programs.
+"""
 
-from dpdjax.physics import centred_freqs, make_scenario
+import os
+
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+                      os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".jax_cache"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import pytest  # noqa: E402
+
+from dpdjax.physics import centred_freqs, make_scenario  # noqa: E402
 
 
 @pytest.fixture
