@@ -44,6 +44,8 @@ class Args:
     """show a progress bar"""
     devices: Optional[int] = None
     """split the episodes over this many devices with jax.sharding (default: all visible devices)"""
+    distributed: bool = False
+    """multi-host: call jax.distributed.initialize() first (run the same command on every host)"""
 
 
 class UsageError(Exception):
@@ -197,6 +199,8 @@ def plot_learning_curve(path: str, rows, title: str):
 
 
 def run(args: Args) -> dict:
+    if args.distributed:  # before anything touches a device
+        jax.distributed.initialize()
     import orbax.checkpoint as ocp
 
     from dpdjax.train import PRESETS, HParams, evaluate, init_runner, make_chunk, make_learner
@@ -209,6 +213,9 @@ def run(args: Args) -> dict:
         if args.updates < 1:
             raise UsageError(f"--updates: must be >= 1, got {args.updates}")
         config = dataclasses.replace(config, n_updates=args.updates)
+    n_dev = jax.device_count() if args.devices is None else args.devices
+    if not 1 <= n_dev <= jax.device_count():
+        raise UsageError(f"--devices: must be in [1, {jax.device_count()}], got {n_dev}")
     out = args.out
     if os.path.exists(out) and not os.path.isdir(out):
         raise UsageError(f"--out: {out} exists and is not a directory")
@@ -237,11 +244,9 @@ def run(args: Args) -> dict:
         json.dump(cfg_json, f, indent=2)
     os.replace(tmp, cfg_path)
 
-    from dpdjax.sharding import episode_mesh, replicate
-    n_dev = jax.device_count() if args.devices is None else args.devices
-    if not 1 <= n_dev <= jax.device_count():
-        raise UsageError(f"--devices: must be in [1, {jax.device_count()}], got {n_dev}")
+    from dpdjax.sharding import episode_mesh, replicate, to_host
     mesh = episode_mesh(n_dev) if n_dev > 1 else None
+    primary = jax.process_index() == 0
     hp = HParams()
     learner = make_learner(config, mesh)
     runner = replicate(init_runner(learner, jax.random.PRNGKey(args.seed), hp), mesh)
@@ -267,7 +272,7 @@ def run(args: Args) -> dict:
         fn = chunk if remaining >= config.chunk_updates else last_chunk
         t0 = time.perf_counter()
         runner, metrics = fn(runner, hp)
-        metrics = jax.device_get(metrics)
+        metrics = to_host(metrics)
         wall = time.perf_counter() - t0
         n_done = int(runner.update)
         n_chunk = len(metrics["final_bound"])
@@ -276,7 +281,8 @@ def run(args: Args) -> dict:
                    env_steps_per_s=n_chunk * config.env_steps_per_update / wall,
                    **{k: np.asarray(v).tolist() for k, v in metrics.items()})
         rows.append(row)
-        _write_metrics(metrics_path, rows)
+        if primary:
+            _write_metrics(metrics_path, rows)
         manager.save(n_done, args=ocp.args.StandardSave(runner))  # atomic: tmp dir, then rename
         manager.wait_until_finished()
         if bar is not None:
@@ -290,7 +296,7 @@ def run(args: Args) -> dict:
 
     # EVALUATION on fixed starts: trained (greedy), random policy, initial geometry.
     t0 = time.perf_counter()
-    traj, rand = evaluate(config, runner.params, mesh=mesh)
+    traj, rand = to_host(evaluate(config, runner.params, mesh=mesh))
     init_b = traj.prev_bounds[0]
     final_b = np.asarray(traj.bounds[-1])
     summary = dict(
@@ -300,7 +306,7 @@ def run(args: Args) -> dict:
         random_bound_m=float(np.asarray(rand.bounds[-1]).mean()),
         initial_bound_m=float(np.asarray(init_b).mean()),
         final_stations_in_low_snr=float(np.asarray(traj.in_low_snr[-1]).mean()),
-        params_digest=params_digest(runner.params),
+        params_digest=params_digest(to_host(runner.params)),
         wall_time_s=train_wall,
         eval_wall_s=time.perf_counter() - t0,
         env_steps=int(runner.update) * config.env_steps_per_update,
@@ -310,6 +316,8 @@ def run(args: Args) -> dict:
         n_devices=n_dev,
         config=cfg_json,
     )
+    if not primary:  # multi-host: process 0 writes the files
+        return summary
     tmp = os.path.join(out, "summary.json.tmp")
     with open(tmp, "w") as f:
         json.dump(summary, f, indent=2)

@@ -76,3 +76,13 @@ def replicate(tree, mesh: Optional[Mesh]):
     if mesh is None:
         return tree
     return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+
+
+def to_host(tree):
+    """Fetch a pytree of (possibly sharded) arrays as NumPy. On one host this is
+    ``jax.device_get``; across hosts every process receives the whole value
+    (``multihost_utils.process_allgather``)."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    from jax.experimental import multihost_utils
+    return multihost_utils.process_allgather(tree, tiled=True)
