@@ -176,14 +176,13 @@ def _write_metrics(path: str, rows):
 
 
 def plot_learning_curve(path: str, rows, title: str):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from dpdjax.plotting import new_figure
     ret = np.concatenate([r["episode_return"] for r in rows])
     fb = np.concatenate([r["final_bound"] for r in rows])
     ib = np.concatenate([r["ib_loss"] for r in rows])
     x = np.arange(1, len(ret) + 1)
-    fig, axes = plt.subplots(3, 1, figsize=(7, 7.5), sharex=True)
+    fig = new_figure(figsize=(7, 7.5))
+    axes = fig.subplots(3, 1, sharex=True)
     axes[0].plot(x, ret)
     axes[0].set_ylabel("episode return")
     axes[1].plot(x, fb)
@@ -195,7 +194,6 @@ def plot_learning_curve(path: str, rows, title: str):
     axes[0].set_title(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def run(args: Args) -> dict:

@@ -7,11 +7,11 @@ from typing import Dict, Optional
 import numpy as np
 
 
-def _mpl():
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
+def new_figure(**kwargs):
+    """A matplotlib Figure that draws off-screen, whatever pyplot's backend (inline in Jupyter,
+    a window, or none): for writing files without touching the user's pyplot state."""
+    from matplotlib.figure import Figure
+    return Figure(**kwargs)
 
 
 def noise_field_grid(world, n: int = 201):
@@ -30,14 +30,14 @@ def plot_map(ax, world, *, geometries: Optional[Dict[str, np.ndarray]] = None,
 
     geometries: name -> [L, 2] m; trajectories: name -> [T, L, 2] m.
     """
-    plt = _mpl()
+    from matplotlib.patches import Circle
     xs, ys, field = noise_field_grid(world)
     km = 1e-3
     im = ax.imshow(field, origin="lower", extent=[xs[0] * km, xs[-1] * km, ys[0] * km, ys[-1] * km],
                    cmap="Greens", vmin=0, vmax=max(20.0, float(field.max())))
     ax.contour(xs * km, ys * km, field, levels=[3.0], colors="green", linewidths=0.8)
     em = np.asarray(world.emitter) * km
-    ax.add_patch(plt.Circle(em, world.forbidden_radius * km, color="grey", alpha=0.35, lw=0))
+    ax.add_patch(Circle(em, world.forbidden_radius * km, color="grey", alpha=0.35, lw=0))
     ax.plot(*em, marker="*", color="k", ms=14, label="emitter")
     markers = "o^sDvP<>"
     for i, (name, st) in enumerate((trajectories or {}).items()):
@@ -59,10 +59,9 @@ def plot_map(ax, world, *, geometries: Optional[Dict[str, np.ndarray]] = None,
 
 def save_map(path, world, **kwargs):
     """Save :func:`plot_map` to ``path`` (PNG)."""
-    plt = _mpl()
-    fig, ax = plt.subplots(figsize=(7, 6))
+    fig = new_figure(figsize=(7, 6))
+    ax = fig.subplots()
     im = plot_map(ax, world, **kwargs)
     fig.colorbar(im, ax=ax, label="noise rise (dB)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)

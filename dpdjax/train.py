@@ -506,7 +506,6 @@ def eval_env_params(config: TrainConfig) -> EnvParams:
     return broadcast_world(World.default(), config.eval_episodes)
 
 
-@functools.partial(jax.jit, static_argnames=("config", "mesh"))
 def evaluate(config: TrainConfig, params, env_params: EnvParams | None = None,
              key: Array | None = None, mesh: Mesh | None = None) -> Tuple[Trajectory, Trajectory]:
     """Roll out the trained policy (greedy) and the uniform random policy on the fixed
@@ -522,6 +521,11 @@ def evaluate(config: TrainConfig, params, env_params: EnvParams | None = None,
       key: the starts' and noise key; default ``PRNGKey(config.eval_seed)``.
       mesh: split the episodes over these devices.
     """
+    return _evaluate(config, mesh, params, env_params, key)  # one positional signature: one compile
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _evaluate(config: TrainConfig, mesh: Mesh | None, params, env_params, key):
     learner = make_learner(config, mesh)
     env_params = eval_env_params(config) if env_params is None else env_params
     key = jax.random.PRNGKey(config.eval_seed) if key is None else key
