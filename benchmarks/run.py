@@ -1,6 +1,6 @@
 """The benchmark suite: dpdjax and a straightforward baseline, measured side by side in one run.
 
-    python -m benchmarks.run [--quick] [--only {crlb,dpd,env,train}] [--out benchmarks/results.json]
+    python -m benchmarks.run [--quick] [--only {crlb,dpd,env,train} ...] [--out benchmarks/results.json]
     python benchmarks/run.py ...                                   (the same)
 
 Groups (each row times dpdjax and its baseline in the same process):
@@ -579,11 +579,11 @@ def print_table(result: Dict) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="tiny sizes: checks that every row runs (compile-bound)")
-    p.add_argument("--only", choices=GROUPS, help="run one group")
+    p.add_argument("--only", choices=GROUPS, nargs="+", help="run only these groups")
     p.add_argument("--out", default=DEFAULT_OUT, help="JSON output path (default benchmarks/results.json)")
     a = p.parse_args(argv)
     sizes = QUICK if a.quick else FULL
-    groups = (a.only,) if a.only else GROUPS
+    groups = tuple(g for g in GROUPS if g in a.only) if a.only else GROUPS
     t_start = time.perf_counter()
     result = dict(machine=machine_info(), quick=a.quick, groups=list(groups), sizes=dataclasses.asdict(sizes),
                   rows=[], tables={})

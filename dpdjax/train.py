@@ -448,10 +448,14 @@ def update_step(learner: Learner, runner: RunnerState, hp: HParams) -> Tuple[Run
                                             jax.random.split(k_perm, cfg.n_epochs))
     aux = jax.tree.map(lambda x: jnp.mean(x, axis=(0, 1)), aux)
     size = message_size(aux.pop("kl_dims"))
+    bits, active = size.bits, size.active_dims.astype(jnp.float32)
+    if not cfg.comm:  # naive agents send nothing: the (untrained) encoder's KL is not a message
+        bits, active = jnp.zeros_like(bits), jnp.zeros_like(active)
+        aux = dict(aux, ib_kl=jnp.zeros_like(aux["ib_kl"]), ib_neg_log_q=jnp.zeros_like(aux["ib_neg_log_q"]))
     metrics = dict(aux, episode_return=jnp.mean(jnp.sum(traj.rewards, 0)),
                    final_bound=jnp.mean(traj.bounds[-1]), mean_bound=jnp.mean(traj.bounds),
-                   final_in_low_snr=jnp.mean(traj.in_low_snr[-1]), message_bits=size.bits,
-                   message_active_dims=size.active_dims.astype(jnp.float32))
+                   final_in_low_snr=jnp.mean(traj.in_low_snr[-1]), message_bits=bits,
+                   message_active_dims=active)
     new = RunnerState(params=params, opt_state=opt_state, key=key, update=runner.update + 1)
     return new, metrics
 

@@ -75,13 +75,15 @@ def test_numpy_estimator_recovers_the_emitter_from_noise_free_data(x64):
 
 def test_quick_benchmark_run_writes_the_rows(tmp_path):
     out = tmp_path / "results.json"
-    proc = subprocess.run([sys.executable, "-m", "benchmarks.run", "--quick", "--out", str(out)], cwd=ROOT,
-                          capture_output=True, text=True, timeout=900)
+    # The train group (two more trainer compiles, ~1 min of the suite) runs in the full suite only.
+    groups = ("crlb", "dpd", "env")
+    proc = subprocess.run([sys.executable, "-m", "benchmarks.run", "--quick", "--only", *groups, "--out", str(out)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     result = json.loads(out.read_text())
     for key in ("cpu", "cores", "jax", "device", "date", "loadavg_start", "loadavg_end"):
         assert key in result["machine"], key
-    assert [r["name"] for r in result["rows"]] == expected_rows(QUICK)
+    assert [r["name"] for r in result["rows"]] == expected_rows(QUICK, groups)
     for r in result["rows"]:
         assert math.isfinite(r["dpdjax"]) and r["dpdjax"] > 0, r
         if r["name"] != "train_compile":  # the one row without a baseline

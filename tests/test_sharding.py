@@ -25,12 +25,12 @@ SCRIPT = textwrap.dedent("""
 
     n = int(sys.argv[1])
     assert jax.device_count() == n, jax.device_count()
-    print(json.dumps(tiny_run(episode_mesh(n))))
+    print(json.dumps(tiny_run(episode_mesh(n), with_eval=n == 4)))
 """)
 
 
-def tiny_run(mesh):
-    """Two updates and an evaluation of a tiny config; a JSON-able digest of the results."""
+def tiny_run(mesh, with_eval=True):
+    """Two updates (and an evaluation) of a tiny config; a JSON-able digest of the results."""
     import numpy as np
 
     from dpdjax.env import EnvConfig
@@ -41,33 +41,39 @@ def tiny_run(mesh):
                       hidden=8, message_dim=2, chunk_updates=2, eval_episodes=16)
     runner = replicate(init_runner(make_learner(cfg, mesh), jax.random.PRNGKey(3), HParams()), mesh)
     runner, metrics = make_chunk(cfg, 2, mesh)(runner, HParams())
-    greedy, rand = evaluate(cfg, runner.params, mesh=mesh)
-    return dict(metrics={k: np.asarray(v).tolist() for k, v in metrics.items()},
-                params=[float(np.abs(np.asarray(x)).sum()) for x in jax.tree.leaves(runner.params)],
-                eval_bounds=np.asarray(greedy.bounds[-1]).tolist(),
-                random_bounds=np.asarray(rand.bounds[-1]).tolist(),
-                shards=len(greedy.bounds.sharding.device_set))
+    out = dict(metrics={k: np.asarray(v).tolist() for k, v in metrics.items()},
+               params=[float(np.abs(np.asarray(x)).sum()) for x in jax.tree.leaves(runner.params)],
+               shards=len(jax.tree.leaves(runner.params)[0].sharding.device_set))
+    if with_eval:
+        greedy, rand = evaluate(cfg, runner.params, mesh=mesh)
+        out.update(eval_bounds=np.asarray(greedy.bounds[-1]).tolist(),
+                   random_bounds=np.asarray(rand.bounds[-1]).tolist(),
+                   eval_shards=len(greedy.bounds.sharding.device_set))
+    return out
 
 
 def test_sharded_runs_match_single_device():
-    """2 and 4 CPU devices (two subprocesses, run concurrently) against this process's 1 device."""
+    """2 and 4 CPU devices (two subprocesses, run concurrently) against this process's 1 device
+    (the evaluation rollout on 4 only: one compile fewer)."""
     procs = {}
     for n in (2, 4):
         env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}", JAX_PLATFORMS="cpu")
         procs[n] = subprocess.Popen([sys.executable, "-c", SCRIPT, str(n), os.path.dirname(__file__)], env=env,
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     one = tiny_run(None)
-    assert one["shards"] == 1
+    assert one["shards"] == 1 and one["eval_shards"] == 1
     for n, proc in procs.items():
         stdout, stderr = proc.communicate(timeout=600)
         assert proc.returncode == 0, stderr[-3000:]
         sharded = json.loads(stdout.strip().splitlines()[-1])
-        assert sharded["shards"] == n
+        assert sharded["shards"] == n  # parameters replicated over the n devices
         for k, v in one["metrics"].items():  # same seed, same metrics (up to the order of float sums)
             np.testing.assert_allclose(sharded["metrics"][k], v, rtol=1e-4, atol=1e-5, err_msg=f"{n}: {k}")
         np.testing.assert_allclose(sharded["params"], one["params"], rtol=1e-4, err_msg=str(n))
-        np.testing.assert_allclose(sharded["eval_bounds"], one["eval_bounds"], rtol=1e-4, err_msg=str(n))
-        np.testing.assert_allclose(sharded["random_bounds"], one["random_bounds"], rtol=1e-5, err_msg=str(n))
+        if n == 4:
+            assert sharded["eval_shards"] == 4  # episodes split over the devices
+            np.testing.assert_allclose(sharded["eval_bounds"], one["eval_bounds"], rtol=1e-4)
+            np.testing.assert_allclose(sharded["random_bounds"], one["random_bounds"], rtol=1e-5)
 
 
 def test_mesh_helpers_on_one_device():
