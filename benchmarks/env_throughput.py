@@ -14,7 +14,6 @@ import json
 import time
 
 import jax
-import jax.numpy as jnp
 
 from dpdjax.env import EnvConfig, LocationEnv
 

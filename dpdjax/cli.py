@@ -19,7 +19,6 @@ import warnings
 from typing import Literal, Optional
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 
@@ -60,9 +59,12 @@ def params_digest(params) -> str:
     return h.hexdigest()
 
 
-def config_dict(config, args: Args) -> dict:
+def config_dict(config, args: Args, hparams=None) -> dict:
+    """DIR/config.json: the TrainConfig, preset, seed, comm and the HParams (floats)."""
+    from dpdjax.train import HParams
+    hp = HParams() if hparams is None else hparams
     return dict(train=_jsonable(dataclasses.asdict(config)), preset=args.preset, seed=args.seed,
-                comm=not args.no_comm)
+                comm=not args.no_comm, hparams={f.name: float(getattr(hp, f.name)) for f in dataclasses.fields(hp)})
 
 
 def _jsonable(x):
@@ -121,7 +123,9 @@ def load_run(directory: str, step: Optional[int] = None):
     Returns:
       (config, runner, meta): the :class:`~dpdjax.train.TrainConfig`, the restored
       :class:`~dpdjax.train.RunnerState` (``runner.params`` are the networks' parameters) and
-      a dict with ``step``, ``seed``, ``preset``, ``comm`` and the metrics rows read so far.
+      a dict with ``step``, ``seed``, ``preset``, ``comm``, ``hparams`` (the
+      :class:`~dpdjax.train.HParams` it was trained with; defaults for runs written before
+      they were recorded) and the metrics rows read so far.
 
     Example:
       >>> config, runner, meta = load_run("runs/paper")
@@ -146,8 +150,9 @@ def load_run(directory: str, step: Optional[int] = None):
             raise UsageError(f"step: no checkpoint {step} in {directory} (have {sorted(manager.all_steps())})")
         runner = manager.restore(step, args=ocp.args.StandardRestore(abstract))
     rows = _read_metrics(os.path.join(directory, "metrics.jsonl"), step)
+    hparams = HParams(**saved.get("hparams", {}))
     return config, runner, dict(step=step, seed=saved["seed"], preset=saved["preset"], comm=saved["comm"],
-                                metrics=rows)
+                                hparams=hparams, metrics=rows)
 
 
 def _read_metrics(path: str, max_update: int):
@@ -196,7 +201,17 @@ def plot_learning_curve(path: str, rows, title: str):
     fig.savefig(path, dpi=110)
 
 
-def run(args: Args) -> dict:
+def run(args: Args, *, config=None, hparams=None) -> dict:
+    """Train into ``args.out`` and return the summary (also written to DIR/summary.json).
+
+    Args:
+      args: the command line.
+      config: a :class:`~dpdjax.train.TrainConfig` to train instead of the preset's (for
+        experiments; ``args.preset`` is still recorded, and ``--no-comm`` / ``--updates`` still
+        apply on top).
+      hparams: the traced :class:`~dpdjax.train.HParams` (default ``HParams()``); recorded in
+        DIR/config.json, so ``--resume`` and :func:`load_run` get them back.
+    """
     if args.distributed:  # before anything touches a device
         jax.distributed.initialize()
     import orbax.checkpoint as ocp
@@ -205,8 +220,9 @@ def run(args: Args) -> dict:
 
     if args.preset not in PRESETS:
         raise UsageError(f"--preset: must be one of {sorted(PRESETS)}, got {args.preset!r}")
-    config = PRESETS[args.preset]
+    config = PRESETS[args.preset] if config is None else config
     config = dataclasses.replace(config, comm=not args.no_comm)
+    hp = HParams() if hparams is None else hparams
     if args.updates is not None:
         if args.updates < 1:
             raise UsageError(f"--updates: must be >= 1, got {args.updates}")
@@ -220,7 +236,7 @@ def run(args: Args) -> dict:
     cfg_path = os.path.join(out, "config.json")
     ckpt_dir = os.path.join(out, "checkpoints")
     metrics_path = os.path.join(out, "metrics.jsonl")
-    cfg_json = config_dict(config, args)
+    cfg_json = config_dict(config, args, hp)
     if args.resume:
         if not os.path.exists(cfg_path):
             raise UsageError(f"--resume: {cfg_path} not found (nothing to resume)")
@@ -245,7 +261,6 @@ def run(args: Args) -> dict:
     from dpdjax.sharding import episode_mesh, replicate, to_host
     mesh = episode_mesh(n_dev) if n_dev > 1 else None
     primary = jax.process_index() == 0
-    hp = HParams()
     learner = make_learner(config, mesh)
     runner = replicate(init_runner(learner, jax.random.PRNGKey(args.seed), hp), mesh)
     manager = _manager(ckpt_dir)

@@ -92,6 +92,11 @@ class TrainConfig:
       shaping: learn from the potential-shaped reward (see :func:`shaped_rewards`).
       advantage: "eq25", the paper's A_i = Q_i(a_i) - E_pi Q_i; or "gae", the TD(lambda)
         return minus E_pi Q_tot, shared by all stations (a lower-variance team advantage).
+      vice_ids: give every station a one-hot station id (the shared networks can then learn a
+        fixed role per vice station). False: vice stations are interchangeable (identical
+        input but for their own observations and the message; only the central station is
+        marked), so one vice policy serves any number of vice stations, and vice stations can
+        tell their roles apart only from their own observations or the central station's message.
     """
 
     env: EnvConfig = EnvConfig()
@@ -110,6 +115,7 @@ class TrainConfig:
     n_regions: int = 8
     advantage: str = "eq25_lambda"
     shaping: bool = True
+    vice_ids: bool = True
 
     def __post_init__(self):
         def bad(field, msg):
@@ -119,6 +125,9 @@ class TrainConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
                 bad(name, f"must be an integer >= 1, got {v!r}")
+        for name in ("comm", "random_worlds", "random_emitter", "shaping", "vice_ids"):
+            if not isinstance(getattr(self, name), bool):
+                bad(name, f"must be True or False, got {getattr(self, name)!r}")
         if self.n_envs % self.n_minibatches:
             bad("n_minibatches", f"must divide n_envs = {self.n_envs}, got {self.n_minibatches}")
         if self.advantage not in ("eq25", "eq25_lambda", "gae"):
@@ -219,6 +228,14 @@ def make_optimizer(hp: HParams) -> optax.GradientTransformation:
 # ---------------------------------------------------------------------------------------
 # NETWORK PLUMBING
 # ---------------------------------------------------------------------------------------
+def station_ids(config: TrainConfig) -> Array:
+    """The id part of each station's input.  [L, L]: one-hot rows, or (``vice_ids=False``)
+    the central station's one-hot row and zero rows for the vice stations."""
+    L, c = config.env.n_stations, config.env.central
+    eye = jnp.eye(L)
+    return eye if config.vice_ids else eye * (jnp.arange(L) == c)[:, None]
+
+
 def agent_inputs(learner: Learner, obs: Observation, message: Array) -> Array:
     """Per-station network input [N, L, D]: own features, station id, message (vice stations),
     the central station's full view (central station only)."""
@@ -226,7 +243,7 @@ def agent_inputs(learner: Learner, obs: Observation, message: Array) -> Array:
     L, c = cfg.env.n_stations, cfg.env.central
     n = obs.agents.shape[0]
     is_central = (jnp.arange(L) == c)[None, :, None]
-    ids = jnp.broadcast_to(jnp.eye(L), (n, L, L))
+    ids = jnp.broadcast_to(station_ids(cfg), (n, L, L))
     msg = jnp.where(is_central, 0.0, message[:, None, :]) if cfg.comm else jnp.zeros((n, L, cfg.message_dim))
     extra = jnp.where(is_central, obs.central[:, None, :], 0.0)
     return jnp.concatenate([obs.agents, ids, msg, extra], axis=-1)
@@ -244,7 +261,7 @@ def init_carry(config: TrainConfig, n: int) -> Carry:
 
 def init_params(learner: Learner, key: Array):
     cfg = learner.config
-    L, A = cfg.env.n_stations, cfg.env.n_actions
+    L = cfg.env.n_stations
     k1, k2, k3, k4 = jax.random.split(key, 4)
     carry = init_carry(cfg, 1)
     x = jnp.zeros((1, L, input_size(cfg)))
@@ -407,7 +424,7 @@ def loss_fn(params, learner: Learner, traj: Trajectory, targets: Targets, hp: HP
     kl_dims = gaussian_kl(enc_out, hp.prior_std)  # [T, N, d]
     vice = jnp.arange(L) != c
     dec_in = jnp.concatenate([jnp.broadcast_to(message[:, :, None, :], message.shape[:2] + (L, cfg.message_dim)),
-                              traj.obs.agents, jnp.broadcast_to(jnp.eye(L), message.shape[:2] + (L, L))], -1)
+                              traj.obs.agents, jnp.broadcast_to(station_ids(cfg), message.shape[:2] + (L, L))], -1)
     dec_logits = learner.nets.decoder.apply(params["decoder"], dec_in)
     log_q = jnp.take_along_axis(jax.nn.log_softmax(dec_logits), traj.actions[..., None], -1)[..., 0]
     neg_log_q = -jnp.sum(log_q * vice) / (jnp.sum(vice) * log_q.shape[0] * log_q.shape[1])

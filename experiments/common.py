@@ -35,7 +35,7 @@ from dpdjax.baselines import (bound_of, circle_geometry, feasible_uniform, optim
 from dpdjax.env import EnvConfig, EnvParams
 from dpdjax.physics import World
 from dpdjax.train import (PRESETS, HParams, TrainConfig, Trajectory, broadcast_world, evaluate,
-                          forward_sequence, init_runner, make_chunk, make_learner, make_train)
+                          forward_sequence, make_learner, make_train)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -292,15 +292,17 @@ def _metrics_from_rows(rows) -> Dict[str, np.ndarray]:
     return {k: np.concatenate([np.asarray(r[k], np.float64) for r in rows]) for k in keys}
 
 
-def load_trained(directory: Path, variant: str, hparams: HParams = HParams()) -> TrainedRun:
-    """A training run directory (``python -m dpdjax.train`` or :func:`train_run_dir`)."""
+def load_trained(directory: Path, variant: str, hparams: Optional[HParams] = None) -> TrainedRun:
+    """A training run directory (``python -m dpdjax.train`` or :func:`train_run_dir`);
+    ``hparams`` default: those recorded in its config.json."""
     from dpdjax.cli import load_run
     config, runner, meta = load_run(str(directory))
     rows = meta["metrics"]
     summary_path = Path(directory) / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else None
     wall = summary["wall_time_s"] if summary and "wall_time_s" in summary else sum(r["wall_s"] for r in rows)
-    return TrainedRun(variant=variant, seed=int(meta["seed"]), config=config, hparams=hparams,
+    return TrainedRun(variant=variant, seed=int(meta["seed"]), config=config,
+                      hparams=meta["hparams"] if hparams is None else hparams,
                       params=runner.params, metrics=_metrics_from_rows(rows), train_wall_s=float(wall),
                       source=str(directory), summary=summary)
 
@@ -329,50 +331,16 @@ def cli_run(runs: Path, variant: str, seed: int) -> TrainedRun:
 
 
 def train_run_dir(directory: Path, config: TrainConfig, hparams: HParams, seed: int, *, preset: str) -> None:
-    """Train with given HParams into a run directory that :func:`dpdjax.cli.load_run` reads
-    (config.json, orbax checkpoints per chunk, metrics.jsonl, summary.json); resumes from the
-    latest checkpoint, and does nothing if summary.json exists."""
-    import orbax.checkpoint as ocp
-
-    from dpdjax.cli import params_digest, restore_latest
+    """Train a config with given HParams into a run directory with the CLI's own loop
+    (:func:`dpdjax.cli.run`: orbax checkpoints per chunk, metrics.jsonl, summary.json);
+    resumes from the latest checkpoint, and does nothing if summary.json exists."""
+    from dpdjax.cli import Args, run
     directory = Path(directory)
     if (directory / "summary.json").exists():
         return
-    directory.mkdir(parents=True, exist_ok=True)
-    cfg = dict(train=config_json(config), preset=preset, seed=seed, comm=config.comm, hparams=hparams_dict(hparams))
-    cfg_path = directory / "config.json"
-    if cfg_path.exists() and json.loads(cfg_path.read_text()) != jsonable(cfg):
-        raise RuntimeError(f"{directory} holds a run with another config; remove it or use another --cache")
-    save_json(cfg_path, cfg)
-    options = ocp.CheckpointManagerOptions(max_to_keep=2, create=True, enable_async_checkpointing=False)
-    manager = ocp.CheckpointManager(str((directory / "checkpoints").resolve()), options=options)
-    runner = init_runner(make_learner(config), jax.random.PRNGKey(seed), hparams)
-    rows = []
-    metrics_path = directory / "metrics.jsonl"
-    if manager.all_steps():
-        step, runner = restore_latest(manager, runner)
-        if metrics_path.exists():
-            rows = [r for r in map(json.loads, metrics_path.read_text().splitlines()) if r["update_end"] <= step]
-    chunks = {}
-    t_start = time.perf_counter()
-    while int(runner.update) < config.n_updates:
-        n = min(config.chunk_updates, config.n_updates - int(runner.update))
-        chunk = chunks.setdefault(n, make_chunk(config, n))
-        t0 = time.perf_counter()
-        runner, metrics = chunk(runner, hparams)
-        metrics = jax.device_get(metrics)
-        wall = time.perf_counter() - t0
-        rows.append(dict(update_end=int(runner.update), updates=n, wall_s=wall,
-                         **{k: np.asarray(v).tolist() for k, v in metrics.items()}))
-        metrics_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
-        manager.save(int(runner.update), args=ocp.args.StandardSave(runner))
-        manager.wait_until_finished()
-        print(f"  {directory.name}: update {int(runner.update)}/{config.n_updates} "
-              f"(final bound {np.mean(metrics['final_bound']):.2f} m, {wall:.0f} s)", flush=True)
-    save_json(directory / "summary.json", dict(wall_time_s=sum(r["wall_s"] for r in rows),
-                                               session_wall_s=time.perf_counter() - t_start,
-                                               updates=int(runner.update), params_digest=params_digest(runner.params),
-                                               config=cfg))
+    resume = (directory / "checkpoints").is_dir() and any((directory / "checkpoints").iterdir())
+    run(Args(out=str(directory), preset=preset, seed=seed, no_comm=not config.comm, resume=resume, progress=False),
+        config=config, hparams=hparams)
 
 
 def trained_runs(preset: Preset, variant: str, seeds: Sequence[int], *, runs: Path, cache: Path) -> List[TrainedRun]:

@@ -82,7 +82,7 @@ def main(argv=None) -> dict:
     preset, out, cache = common.setup(args)
     t0 = time.perf_counter()
     world = World.default()
-    methods, walls, paths = {}, {}, {}
+    methods, paths = {}, {}
     for variant in ("comm", "naive"):
         (run,) = common.trained_runs(preset, variant, [args.seed], runs=Path(args.runs), cache=cache)
         greedy, _, c_s, r_s = common.evaluate_run(preset, run, common.default_worlds(run.config.eval_episodes))

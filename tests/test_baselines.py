@@ -1,7 +1,6 @@
 """Geometry baselines: the gradient optimiser reaches the analytic free-space optimum."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

@@ -86,7 +86,6 @@ def test_observations_use_nothing_of_the_emitter_or_noise_field():
     """Features are a function of (signal statistic, own noise estimate, own geometry) only:
     the knowledge scenario carries NaN for the emitter and gains, and the outputs stay finite.
     Changing the noise field or emitter changes observations only through the signals."""
-    env = LocationEnv(CFG)
     world = World.default()
     stations = jnp.array([[3000.0, 1000.0], [-2500.0, 2000.0], [100.0, -4000.0]])
     u, nh = sample_statistic(jax.random.PRNGKey(0), world.scenario(stations))
@@ -122,8 +121,8 @@ def test_sampled_statistic_matches_synthesized_in_distribution(x64):
 def test_vmap_over_worlds():
     env = LocationEnv(CFG)
     worlds = jax.vmap(lambda k: World.random(k))(jax.random.split(jax.random.PRNGKey(0), 3))
-    obs, state = jax.vmap(env.reset, in_axes=(0, 0))(jax.random.split(jax.random.PRNGKey(1), 3),
-                                                     EnvParams(world=worlds))
+    obs, state = jax.jit(jax.vmap(env.reset, in_axes=(0, 0)))(jax.random.split(jax.random.PRNGKey(1), 3),
+                                                              EnvParams(world=worlds))
     assert state.stations.shape == (3, 3, 2)
     assert np.all(np.isfinite(np.asarray(state.bound)))
 

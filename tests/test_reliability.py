@@ -113,3 +113,17 @@ def test_bad_flags_give_one_line_errors(argv, expect, capsys):
     assert train_main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and expect in err and "\n" not in err and "Traceback" not in err
+
+
+def test_hparams_are_recorded_and_guard_resume(tmp_path):
+    """cli.run(..., hparams=...) trains with them, load_run returns them, and --resume with
+    other HParams is refused (config.json records them)."""
+    from dpdjax.cli import Args, UsageError, load_run, run
+    from dpdjax.train import HParams
+    out = str(tmp_path / "hp")
+    hp = HParams(lr=5e-4, ib_lambda=0.0)
+    run(Args(out=out, preset="test", updates=2, progress=False), hparams=hp)
+    _, runner, meta = load_run(out)
+    assert meta["hparams"] == hp and int(runner.update) == 2
+    with pytest.raises(UsageError, match="hparams"):
+        run(Args(out=out, preset="test", updates=2, resume=True, progress=False))

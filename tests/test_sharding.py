@@ -53,10 +53,12 @@ def tiny_run(mesh, with_eval=True):
 
 
 def test_sharded_runs_match_single_device():
-    """2 and 4 CPU devices (two subprocesses, run concurrently) against this process's 1 device
-    (the evaluation rollout on 4 only: one compile fewer)."""
+    """4 CPU devices (a subprocess, run concurrently) against this process's 1 device: the
+    training chunk and the evaluation rollout. Other device counts: DPDJAX_TEST_DEVICES="2,4"
+    (one multi-device case by default keeps the suite short)."""
     procs = {}
-    for n in (2, 4):
+    counts = [int(n) for n in os.environ.get("DPDJAX_TEST_DEVICES", "4").split(",")]
+    for n in counts:
         env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}", JAX_PLATFORMS="cpu")
         procs[n] = subprocess.Popen([sys.executable, "-c", SCRIPT, str(n), os.path.dirname(__file__)], env=env,
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -71,7 +73,7 @@ def test_sharded_runs_match_single_device():
             np.testing.assert_allclose(sharded["metrics"][k], v, rtol=1e-4, atol=1e-5, err_msg=f"{n}: {k}")
         np.testing.assert_allclose(sharded["params"], one["params"], rtol=1e-4, err_msg=str(n))
         if n == 4:
-            assert sharded["eval_shards"] == 4  # episodes split over the devices
+            assert sharded["eval_shards"] == n  # episodes split over the devices
             np.testing.assert_allclose(sharded["eval_bounds"], one["eval_bounds"], rtol=1e-4)
             np.testing.assert_allclose(sharded["random_bounds"], one["random_bounds"], rtol=1e-5)
 

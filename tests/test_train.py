@@ -58,14 +58,21 @@ def test_train_vmaps_over_seeds():
 
 
 def test_naive_variant_sends_no_message():
-    cfg = dataclasses.replace(TINY, comm=False)
-    learner = make_learner(cfg)
-    runner = init_runner(learner, jax.random.PRNGKey(0), HParams())
-    traj = rollout(learner, runner.params, jax.random.PRNGKey(1), n_envs=8)
-    from dpdjax.train import agent_inputs
-    x = agent_inputs(learner, jax.tree.map(lambda v: v[0], traj.obs), jnp.ones((8, cfg.message_dim)))
-    start = cfg.env.agent_obs_size + cfg.env.n_stations
-    assert np.all(np.asarray(x[..., start:start + cfg.message_dim]) == 0)
+    """The message slice of the agents' input: zero for naive agents; with messages, the vice
+    stations read it and the central station (which sends it) does not."""
+    from dpdjax.train import agent_inputs, broadcast_world
+    env = make_learner(TINY).env
+    obs, _ = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), 8),
+                                          broadcast_world(env.default_params().world, 8))
+    start = TINY.env.agent_obs_size + TINY.env.n_stations
+    msg = {}
+    for comm in (False, True):
+        learner = make_learner(dataclasses.replace(TINY, comm=comm))
+        x = agent_inputs(learner, obs, jnp.ones((8, TINY.message_dim)))
+        msg[comm] = np.asarray(x[..., start:start + TINY.message_dim])  # [N, L, d]
+    assert np.all(msg[False] == 0)
+    c = TINY.env.central
+    assert np.all(msg[True][:, c] == 0) and np.all(np.delete(msg[True], c, axis=1) == 1)
 
 
 def test_smoke_preset_learns(tmp_path):
@@ -87,3 +94,25 @@ def test_cli_rejects_bad_input(tmp_path, capsys):
     assert train_main(["--preset", "nope", "--out", str(tmp_path / "x")]) == 2
     assert train_main(["--preset", "smoke", "--out", str(tmp_path / "y"), "--resume"]) == 2
     assert "--resume" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("vice_ids", [False, True])
+def test_vice_stations_are_interchangeable_without_ids(vice_ids):
+    """vice_ids=False: swapping two vice stations' observations swaps their policies and
+    values exactly (one vice policy); with ids the outputs depend on which station is which."""
+    from dpdjax.env import Observation
+    from dpdjax.train import init_carry, network_step
+    cfg = dataclasses.replace(TINY, vice_ids=vice_ids)
+    learner = make_learner(cfg)
+    params = init_runner(learner, jax.random.PRNGKey(0), HParams()).params
+    L, F = cfg.env.n_stations, cfg.env.agent_obs_size
+    agents = jax.random.normal(jax.random.PRNGKey(1), (4, L, F))
+    obs = Observation(agents=agents, central=jax.random.normal(jax.random.PRNGKey(2), (4, cfg.env.central_obs_size)))
+    swap = jnp.array([0, 2, 1])
+    obs_swapped = Observation(agents=agents[:, swap], central=obs.central)
+    first, eps = jnp.ones((4,), bool), jnp.zeros((4, cfg.message_dim))
+    _, logits, q, _, _ = network_step(learner, params, init_carry(cfg, 4), obs, first, eps)
+    _, logits_s, q_s, _, _ = network_step(learner, params, init_carry(cfg, 4), obs_swapped, first, eps)
+    same = np.allclose(logits_s[:, 1:], logits[:, swap][:, 1:], atol=1e-6) and \
+        np.allclose(q_s[:, 1:], q[:, swap][:, 1:], atol=1e-6)
+    assert same == (not vice_ids)

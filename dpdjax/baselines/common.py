@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 
 from dpdjax.crlb import error_bound
 from dpdjax.physics import World
