@@ -62,7 +62,7 @@ def params_digest(params) -> str:
 def config_dict(config, args: Args, hparams=None) -> dict:
     """DIR/config.json: the TrainConfig, preset, seed, comm and the HParams (floats)."""
     from dpdjax.train import HParams
-    hp = HParams() if hparams is None else hparams
+    hp = preset_hparams(args.preset) if hparams is None else hparams
     return dict(train=_jsonable(dataclasses.asdict(config)), preset=args.preset, seed=args.seed,
                 comm=not args.no_comm, hparams={f.name: float(getattr(hp, f.name)) for f in dataclasses.fields(hp)})
 
@@ -101,6 +101,16 @@ def restore_latest(manager, abstract_state):
         except Exception as e:  # corrupt or partial checkpoint
             warnings.warn(f"checkpoint {step} unreadable ({type(e).__name__}: {str(e)[:120]}); trying older")
     raise UsageError(f"--resume: no readable checkpoint in {manager.directory} (tried {steps})")
+
+
+CLUMP_M = 500.0  # m: two stations closer than this share one position (the gaps on the 1 km ring are ~1.7 km apart)
+
+
+def min_separation(stations: np.ndarray) -> np.ndarray:
+    """Smallest distance between two stations of each geometry.  [..., L, 2] m -> [...] m."""
+    d = np.linalg.norm(stations[..., :, None, :] - stations[..., None, :, :], axis=-1)
+    L = stations.shape[-2]
+    return np.min(np.where(np.eye(L, dtype=bool), np.inf, d), axis=(-1, -2))
 
 
 def config_from_dict(d: dict):
@@ -209,20 +219,21 @@ def run(args: Args, *, config=None, hparams=None) -> dict:
       config: a :class:`~dpdjax.train.TrainConfig` to train instead of the preset's (for
         experiments; ``args.preset`` is still recorded, and ``--no-comm`` / ``--updates`` still
         apply on top).
-      hparams: the traced :class:`~dpdjax.train.HParams` (default ``HParams()``); recorded in
-        DIR/config.json, so ``--resume`` and :func:`load_run` get them back.
+      hparams: the traced :class:`~dpdjax.train.HParams` (default: the preset's,
+        :func:`~dpdjax.train.preset_hparams`); recorded in DIR/config.json, so ``--resume`` and
+        :func:`load_run` get them back.
     """
     if args.distributed:  # before anything touches a device
         jax.distributed.initialize()
     import orbax.checkpoint as ocp
 
-    from dpdjax.train import PRESETS, HParams, evaluate, init_runner, make_chunk, make_learner
+    from dpdjax.train import PRESETS, evaluate, init_runner, make_chunk, make_learner, preset_hparams
 
     if args.preset not in PRESETS:
         raise UsageError(f"--preset: must be one of {sorted(PRESETS)}, got {args.preset!r}")
     config = PRESETS[args.preset] if config is None else config
     config = dataclasses.replace(config, comm=not args.no_comm)
-    hp = HParams() if hparams is None else hparams
+    hp = preset_hparams(args.preset) if hparams is None else hparams
     if args.updates is not None:
         if args.updates < 1:
             raise UsageError(f"--updates: must be >= 1, got {args.updates}")
@@ -311,6 +322,7 @@ def run(args: Args, *, config=None, hparams=None) -> dict:
     t0 = time.perf_counter()
     traj, rand = to_host(evaluate(config, runner.params, mesh=mesh))
     init_b = traj.prev_bounds[0]
+    sep = min_separation(np.asarray(traj.stations[-1]))
     final_b = np.asarray(traj.bounds[-1])
     summary = dict(
         final_bound_m=float(final_b.mean()),
@@ -319,6 +331,8 @@ def run(args: Args, *, config=None, hparams=None) -> dict:
         random_bound_m=float(np.asarray(rand.bounds[-1]).mean()),
         initial_bound_m=float(np.asarray(init_b).mean()),
         final_stations_in_low_snr=float(np.asarray(traj.in_low_snr[-1]).mean()),
+        final_min_separation_m=float(sep.mean()),
+        final_clumped_fraction=float((sep < CLUMP_M).mean()),
         params_digest=params_digest(to_host(runner.params)),
         wall_time_s=train_wall,
         eval_wall_s=time.perf_counter() - t0,

@@ -154,13 +154,31 @@ PRESETS: Dict[str, TrainConfig] = {
     "test": TrainConfig(env=EnvConfig(t_max=8), n_envs=16, n_updates=6, n_epochs=1, n_minibatches=2,
                         hidden=16, message_dim=2, chunk_updates=2, eval_episodes=32),
     # The paper's scenario: 3 stations, t_max 100, the default world. ~10 minutes on 2 cores.
-    "paper": TrainConfig(env=EnvConfig(n_stations=3, t_max=100), n_envs=128, n_updates=300, n_epochs=2,
-                         n_minibatches=2, hidden=64, message_dim=8, chunk_updates=25, eval_episodes=256),
+    # Interchangeable vice stations (no station ids): which of the ring's three gaps a vice
+    # station should take depends on where the others are, which only the central station
+    # sees, so that is what a message can carry. A 2000 m move lets a station hop across the
+    # forbidden disc to another gap in one step (receivers are off while moving) instead of
+    # crawling through the low-SNR clusters between gaps.
+    "paper": TrainConfig(env=EnvConfig(n_stations=3, t_max=100, distances=(100.0, 300.0, 800.0, 2000.0)),
+                         n_envs=128, n_updates=300, n_epochs=2, n_minibatches=2, hidden=64, message_dim=8,
+                         chunk_updates=25, eval_episodes=256, vice_ids=False),
 }
 # The paper's scenario on a distribution of maps: a random emitter position and random low-SNR
 # regions per episode, evaluated on held-out maps. Vice stations learn where the emitter is only
 # from their own signals or the central station's message.
 PRESETS["paper_random"] = dataclasses.replace(PRESETS["paper"], random_worlds=True, random_emitter=True)
+
+# Traced hyperparameters of each preset (others: HParams()). The paper presets keep more
+# entropy: with ent_coef 0.01 the stations commit early to two sharing one gap.
+PRESET_HPARAMS: Dict[str, HParams] = {
+    "paper": HParams(ent_coef=0.03),
+    "paper_random": HParams(ent_coef=0.03),
+}
+
+
+def preset_hparams(name: str) -> HParams:
+    """The HParams a preset trains with (``PRESET_HPARAMS``, default ``HParams()``)."""
+    return PRESET_HPARAMS.get(name, HParams())
 
 
 # ---------------------------------------------------------------------------------------

@@ -35,7 +35,7 @@ from dpdjax.baselines import (bound_of, circle_geometry, feasible_uniform, optim
 from dpdjax.env import EnvConfig, EnvParams
 from dpdjax.physics import World
 from dpdjax.train import (PRESETS, HParams, TrainConfig, Trajectory, broadcast_world, evaluate,
-                          forward_sequence, make_learner, make_train)
+                          forward_sequence, make_learner, make_train, preset_hparams)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -74,6 +74,7 @@ class Preset:
     Attributes:
       name: "quick" or "paper".
       train: the training config of the agents.
+      hparams: the HParams the agents train with (each variant overrides some, ``VARIANTS``).
       seeds: training seeds of each variant.
       fast_compile: compile with :data:`FAST_COMPILE` (quick only).
       static: budgets of the geometry baselines.
@@ -87,6 +88,7 @@ class Preset:
 
     name: str
     train: TrainConfig
+    hparams: HParams
     seeds: Tuple[int, ...]
     fast_compile: bool
     static: StaticBudget
@@ -104,17 +106,19 @@ QUICK_TRAIN = TrainConfig(env=EnvConfig(t_max=12), n_envs=16, n_updates=10, n_ep
                           hidden=16, message_dim=2, chunk_updates=10, eval_episodes=16)
 
 PRESET_TABLE: Dict[str, Preset] = {
-    "quick": Preset(name="quick", train=QUICK_TRAIN, seeds=(0, 1, 2), fast_compile=True,
+    "quick": Preset(name="quick", train=QUICK_TRAIN, hparams=HParams(), seeds=(0, 1, 2), fast_compile=True,
                     static=StaticBudget(n_starts=8, steps=60, population=16, generations=20, n_random=64),
                     n_static=4, starts_per_map=4, episodes=2, n_est=100),
-    "paper": Preset(name="paper", train=PRESETS["paper"], seeds=(0, 1, 2, 3, 4), fast_compile=False,
+    "paper": Preset(name="paper", train=PRESETS["paper"], hparams=preset_hparams("paper"), seeds=(0, 1, 2, 3, 4),
+                    fast_compile=False,
                     static=StaticBudget(), n_static=16, starts_per_map=16, episodes=4, n_est=200),
 }
 
-VARIANTS: Dict[str, Tuple[bool, HParams]] = {
-    "comm": (True, HParams()),
-    "naive": (False, HParams()),
-    "comm_noib": (True, HParams(ib_lambda=0.0)),
+# variant -> (sends messages, HParams overrides on the preset's)
+VARIANTS: Dict[str, Tuple[bool, Dict[str, float]]] = {
+    "comm": (True, {}),
+    "naive": (False, {}),
+    "comm_noib": (True, {"ib_lambda": 0.0}),
 }
 VARIANT_LABELS = {"comm": "agents with messages", "naive": "naive agents",
                   "comm_noib": "agents with messages, no IB term"}
@@ -224,6 +228,11 @@ def jsonable(x):
     return x
 
 
+def variant_hparams(preset: Preset, variant: str) -> HParams:
+    """The HParams of a variant: the preset's, with the variant's overrides."""
+    return preset.hparams.replace(**VARIANTS[variant][1])
+
+
 def hparams_dict(hp: HParams) -> dict:
     return {f.name: float(getattr(hp, f.name)) for f in dataclasses.fields(hp)}
 
@@ -240,7 +249,7 @@ def _digest(obj) -> str:
 
 def _quick_cache_dir(preset: Preset, cache: Path) -> Path:
     key = dict(train=config_json(preset.train), seeds=preset.seeds,
-               variants={v: hparams_dict(hp) for v, (_, hp) in VARIANTS.items()})
+               variants={v: hparams_dict(variant_hparams(preset, v)) for v in VARIANTS})
     return cache / f"quick-{_digest(key)}"
 
 
@@ -260,7 +269,7 @@ def quick_runs(preset: Preset, cache: Path) -> Dict[str, List[TrainedRun]]:
         for comm, members in groups.items():
             config = dataclasses.replace(preset.train, comm=comm)
             keys = jnp.stack([jax.random.PRNGKey(s) for _, s in members])
-            hps = [VARIANTS[v][1] for v, _ in members]
+            hps = [variant_hparams(preset, v) for v, _ in members]
             hp = jax.tree.map(lambda *x: jnp.asarray(x, jnp.float32), *hps)
             (runner, metrics), c_s, r_s = timed(("train", config), jax.vmap(make_train(config)), (keys, hp),
                                                 fast=preset.fast_compile)
@@ -273,7 +282,7 @@ def quick_runs(preset: Preset, cache: Path) -> Dict[str, List[TrainedRun]]:
     walls = json.loads(done.read_text())["walls"]
     out = {}
     for v, seeds in wanted.items():
-        comm, hp = VARIANTS[v]
+        comm, hp = VARIANTS[v][0], variant_hparams(preset, v)
         config = dataclasses.replace(preset.train, comm=comm)
         out[v] = []
         for s in seeds:
@@ -334,13 +343,17 @@ def train_run_dir(directory: Path, config: TrainConfig, hparams: HParams, seed: 
     """Train a config with given HParams into a run directory with the CLI's own loop
     (:func:`dpdjax.cli.run`: orbax checkpoints per chunk, metrics.jsonl, summary.json);
     resumes from the latest checkpoint, and does nothing if summary.json exists."""
-    from dpdjax.cli import Args, run
+    from dpdjax.cli import Args, config_dict, run
     directory = Path(directory)
+    args = Args(out=str(directory), preset=preset, seed=seed, no_comm=not config.comm, progress=False)
     if (directory / "summary.json").exists():
+        saved = json.loads((directory / "config.json").read_text())
+        if saved != config_dict(config, args, hparams):
+            raise RuntimeError(f"{directory} holds a finished run of another config or HParams; "
+                               "remove it or use another --cache")
         return
     resume = (directory / "checkpoints").is_dir() and any((directory / "checkpoints").iterdir())
-    run(Args(out=str(directory), preset=preset, seed=seed, no_comm=not config.comm, resume=resume, progress=False),
-        config=config, hparams=hparams)
+    run(dataclasses.replace(args, resume=resume), config=config, hparams=hparams)
 
 
 def trained_runs(preset: Preset, variant: str, seeds: Sequence[int], *, runs: Path, cache: Path) -> List[TrainedRun]:
@@ -358,8 +371,9 @@ def trained_runs(preset: Preset, variant: str, seeds: Sequence[int], *, runs: Pa
             d = cache / f"paper_comm_noib_s{s}"
             if not (d / "summary.json").exists():
                 print(f"training {d} (HParams(ib_lambda=0); ~10 min on 2 cores; resumable)", flush=True)
-            train_run_dir(d, dataclasses.replace(preset.train, comm=True), VARIANTS[variant][1], s, preset="paper")
-            out.append(load_trained(d, variant, VARIANTS[variant][1]))
+            train_run_dir(d, dataclasses.replace(preset.train, comm=True), variant_hparams(preset, variant), s,
+                          preset="paper")
+            out.append(load_trained(d, variant))
         return out
     return [cli_run(runs, variant, s) for s in seeds]
 

@@ -30,6 +30,7 @@ if __package__ in (None, ""):  # run as a script: make `experiments` importable
 
 import numpy as np
 
+from dpdjax.cli import CLUMP_M, min_separation
 from experiments import common
 
 NAME = "compare_methods"
@@ -41,19 +42,21 @@ def agent_rows(preset, runs, worlds, n_maps):
     the default map) plus the random-policy and start rows (the same for every run)."""
     rows, extra = {}, {}
     for variant, rs in runs.items():
-        per_seed, low, walls = [], [], []
+        per_seed, low, shared, walls = [], [], [], []
         for r in rs:
             greedy, rand, c_s, r_s = common.evaluate_run(preset, r, worlds)
             b = np.asarray(greedy.bounds[-1], np.float64).reshape(n_maps, -1)  # [maps, starts]
             per_seed.append(b)
             low.append(np.asarray(greedy.in_low_snr[-1]).mean())
+            shared.append((min_separation(np.asarray(greedy.stations[-1])) < CLUMP_M).mean())
             walls.append(dict(evaluate_compile=c_s, evaluate=r_s, train=r.train_wall_s))
             if not extra:
                 extra["random policy (same starts)"] = np.asarray(rand.bounds[-1], np.float64).reshape(n_maps, -1)
                 extra["start geometry"] = np.asarray(greedy.prev_bounds[0], np.float64).reshape(n_maps, -1)
                 extra["_low"] = {"random policy (same starts)": float(np.asarray(rand.in_low_snr[-1]).mean())}
         rows[variant] = dict(bounds=np.stack(per_seed), in_low=float(np.mean(low)), walls=walls,
-                             seeds=[r.seed for r in rs])
+                             seeds=[r.seed for r in rs], shared=float(np.mean(shared)),
+                             shared_per_seed=[float(x) for x in shared])
     return rows, extra
 
 
@@ -90,21 +93,23 @@ def summarise_static(name: str, res: common.StaticResult, oracle_per_map: np.nda
     ratio = (per_world / oracle_per_map).mean() if heldout else per_world.mean() / oracle_per_map.mean()
     return dict(mean=float(per_world.mean()), std=std, std_over=what, ratio_to_oracle=float(ratio),
                 bound_empirical_mean=float(res.bound_empirical.mean()),
+                shared_position=float((min_separation(res.stations) < CLUMP_M).mean()),
                 in_low_snr=float(res.in_low_snr.mean()), wall_s=dict(compile=res.compile_s, run=res.run_s))
 
 
 def table(title: str, rows: dict) -> str:
     lines = [f"### {title}", "",
              "| method | final bound (m), mean | std (m) | std over | / oracle | stations in low-SNR | "
-             "message bits | active dims | wall (s) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             f"two stations within {CLUMP_M:.0f} m | message bits | active dims | wall (s) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, r in rows.items():
         bits = "" if r.get("message_bits") is None else f"{r['message_bits']:.3f}"
         dims = "" if r.get("message_active_dims") is None else f"{r['message_active_dims']:.1f}"
         wall = "" if r.get("wall_note") is None else r["wall_note"]
         low = "" if r.get("in_low_snr") is None else f"{r['in_low_snr']:.3f}"
+        shared = "" if r.get("shared_position") is None else f"{r['shared_position']:.3f}"
         lines.append(f"| {name} | {r['mean']:.3f} | {r['std']:.3f} | {r['std_over']} | {r['ratio_to_oracle']:.3f} | "
-                     f"{low} | {bits} | {dims} | {wall} |")
+                     f"{low} | {shared} | {bits} | {dims} | {wall} |")
     return "\n".join(lines) + "\n\n"
 
 
@@ -167,6 +172,7 @@ def main(argv=None) -> dict:
             row = summarise_agents(a["bounds"], oracle_per_map, heldout)
             m = messages[v]
             row.update(in_low_snr=a["in_low"], seeds=a["seeds"], message_bits=m["message_bits"],
+                       shared_position=a["shared"], shared_position_per_seed=a["shared_per_seed"],
                        message_active_dims=m["message_active_dims"], wall_s=a["walls"],
                        wall_note=f"train {np.mean([w['train'] for w in a['walls']]):.0f}, "
                                  f"eval {np.mean([w['evaluate'] for w in a['walls']]):.1f}")

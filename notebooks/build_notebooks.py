@@ -900,7 +900,8 @@ NB03 = [
     ## 1. The preset
 
     A `TrainConfig` holds the static structure of training: the environment (L = 3 stations,
-    episode length $t_{max}$, 25 actions: stay or move 100/300/800 m in 8 directions), the
+    episode length $t_{max}$, 25 actions: stay or move 100/300/800 m in 8 directions; the
+    `paper` preset adds a 2000 m move), the
     number of parallel episodes per update, updates, epochs and network sizes. Presets are
     named configs; the paper's scenario is `paper` (about 10 minutes on two cores).
     """),
@@ -988,8 +989,8 @@ NB03 = [
     preset's minute of training (the full size) the agents have learned the first lesson of
     the bound, to walk straight in to the forbidden circle where path loss is lowest and to
     spread around it, but not yet the second: many end inside the low-SNR clusters on the
-    ring (next section). The `paper` preset's longer training learns that too (README: 3.0 m
-    against the oracle's 2.8 m, no station in a low-SNR region).
+    ring (next section). The `paper` preset's longer training learns that too (README: 2.88 m
+    against the oracle's 2.80 m, no station in a low-SNR region).
     """),
     code("""
     fig, ax = plt.subplots(figsize=(6, 5))
@@ -1056,7 +1057,7 @@ NB03 = [
     **Next.** The paper's scenario trains with `python -m dpdjax.train --preset paper --out DIR`
     (add `--no-comm` for the naive agents without messages); `load_run(DIR)` and the cells above
     read it the same way. The README's results section compares it with the oracle and the
-    GA/PSO baselines over three seeds.
+    GA/PSO baselines over five seeds.
     """),
 ]
 

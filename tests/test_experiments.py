@@ -94,6 +94,8 @@ def test_compare_methods(tmp_path, cache):
             assert row["mean"] > 0 and row["std"] >= 0 and row["std_over"], (world, key)
             assert math.isfinite(row["mean"]) and math.isfinite(row["ratio_to_oracle"]), (world, key)
         assert rows["random placement"]["mean"] > rows["gradient (true world, oracle)"]["mean"]
+        for key in ("agents with messages (3 seeds)", "naive agents (3 seeds)", "gradient (true world, oracle)"):
+            assert 0.0 <= rows[key]["shared_position"] <= 1.0, (world, key)
     maps = r["worlds"]["held-out random maps"]
     assert maps["n_maps"] == len(maps["oracle_bound_m"]) == 4
     np.testing.assert_allclose(maps["rows"]["gradient (true world, oracle)"]["ratio_to_oracle"], 1.0, rtol=1e-6)

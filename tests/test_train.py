@@ -81,13 +81,28 @@ def test_smoke_preset_learns(tmp_path):
     assert train_main(["--preset", "smoke", "--out", str(out), "--no-progress"]) == 0
     s = json.loads((out / "summary.json").read_text())
     for field in ("final_bound_m", "random_bound_m", "initial_bound_m", "params_digest", "wall_time_s",
-                  "env_steps", "config"):
+                  "env_steps", "config", "final_min_separation_m", "final_clumped_fraction"):
         assert field in s
     assert s["final_bound_m"] < 0.8 * s["random_bound_m"], s
     rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) >= 4  # several chunks
     assert (out / "learning_curve.png").stat().st_size > 10_000
     assert len(list((out / "checkpoints").iterdir())) >= 1
+    # experiments/gap_sharing.py reads the run back and re-evaluates the same episodes
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from experiments import gap_sharing
+    (row,) = gap_sharing.main(["--out", str(tmp_path / "gaps"), str(out)])["rows"]
+    np.testing.assert_allclose(row["final_bound_m"], s["final_bound_m"], rtol=1e-6)
+    np.testing.assert_allclose(row["shared_fraction"], s["final_clumped_fraction"], rtol=1e-6)
+    assert row["episodes"] == 256 and (tmp_path / "gaps" / "gap_sharing.md").exists()
+
+
+def test_min_separation_known_answer():
+    from dpdjax.cli import min_separation
+    st = np.array([[[0.0, 0.0], [3.0, 4.0], [10.0, 0.0]], [[0.0, 0.0], [0.0, 100.0], [100.0, 0.0]]])
+    np.testing.assert_allclose(min_separation(st), [5.0, 100.0])
 
 
 def test_cli_rejects_bad_input(tmp_path, capsys):
