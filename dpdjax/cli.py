@@ -29,7 +29,7 @@ class Args:
     out: str
     """run directory (created; checkpoints, metrics, summary and plots go here)"""
     preset: Literal["smoke", "paper", "paper_random", "test"] = "paper"
-    """training preset: smoke (a minute), paper (the paper's scenario, ~10 minutes), paper_random (the
+    """training preset: smoke (a minute), paper (the paper's scenario, ~11 minutes on 2 cores), paper_random (the
     paper's scenario on random maps with a random emitter), test (seconds)"""
     seed: int = 0
     """PRNG seed of the run"""
@@ -61,7 +61,7 @@ def params_digest(params) -> str:
 
 def config_dict(config, args: Args, hparams=None) -> dict:
     """DIR/config.json: the TrainConfig, preset, seed, comm and the HParams (floats)."""
-    from dpdjax.train import HParams
+    from dpdjax.train import preset_hparams
     hp = preset_hparams(args.preset) if hparams is None else hparams
     return dict(train=_jsonable(dataclasses.asdict(config)), preset=args.preset, seed=args.seed,
                 comm=not args.no_comm, hparams={f.name: float(getattr(hp, f.name)) for f in dataclasses.fields(hp)})

@@ -153,7 +153,7 @@ PRESETS: Dict[str, TrainConfig] = {
     # Seconds of compute, for tests of the CLI's checkpointing and resume.
     "test": TrainConfig(env=EnvConfig(t_max=8), n_envs=16, n_updates=6, n_epochs=1, n_minibatches=2,
                         hidden=16, message_dim=2, chunk_updates=2, eval_episodes=32),
-    # The paper's scenario: 3 stations, t_max 100, the default world. ~10 minutes on 2 cores.
+    # The paper's scenario: 3 stations, t_max 100, the default world. ~11 minutes on 2 cores.
     # Interchangeable vice stations (no station ids): which of the ring's three gaps a vice
     # station should take depends on where the others are, which only the central station
     # sees, so that is what a message can carry. A 2000 m move lets a station hop across the

@@ -326,11 +326,17 @@ def _guard_in_progress(directory: Path, quiet_minutes: float = 15.0) -> None:
 
 def cli_run(runs: Path, variant: str, seed: int) -> TrainedRun:
     """RUNS/paper_{comm,naive}_s{seed}; trained (or resumed) with ``dpdjax.cli.run`` if it has
-    no summary.json."""
-    from dpdjax.cli import Args, run
+    no summary.json; a finished run of another config (e.g. an older paper preset) is refused."""
+    from dpdjax.cli import Args, config_dict, run
     comm, _ = VARIANTS[variant]
     directory = Path(runs) / f"paper_{variant}_s{seed}"
-    if not (directory / "summary.json").exists():
+    if (directory / "summary.json").exists():
+        expected = config_dict(dataclasses.replace(PRESETS["paper"], comm=comm),
+                               Args(out=str(directory), preset="paper", seed=seed, no_comm=not comm))
+        if json.loads((directory / "config.json").read_text()) != expected:
+            raise RuntimeError(f"{directory} holds a run of another config than the current paper preset; "
+                               "move it away or pass another --runs")
+    else:
         resume = (directory / "checkpoints").is_dir() and any((directory / "checkpoints").iterdir())
         if directory.exists():
             _guard_in_progress(directory)

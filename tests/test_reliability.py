@@ -115,15 +115,14 @@ def test_bad_flags_give_one_line_errors(argv, expect, capsys):
     assert err.startswith("error:") and expect in err and "\n" not in err and "Traceback" not in err
 
 
-def test_hparams_are_recorded_and_guard_resume(tmp_path):
-    """cli.run(..., hparams=...) trains with them, load_run returns them, and --resume with
-    other HParams is refused (config.json records them)."""
+def test_hparams_are_recorded_and_guard_resume(reference, tmp_path):
+    """config.json records the HParams a run trained with, load_run returns them, and resuming
+    with other HParams (cli.run(..., hparams=...)) is refused."""
     from dpdjax.cli import Args, UsageError, load_run, run
-    from dpdjax.train import HParams
+    from dpdjax.train import HParams, preset_hparams
+    _, runner, meta = load_run(reference)
+    assert meta["hparams"] == preset_hparams("test") and int(runner.update) == 6
     out = str(tmp_path / "hp")
-    hp = HParams(lr=5e-4, ib_lambda=0.0)
-    run(Args(out=out, preset="test", updates=2, progress=False), hparams=hp)
-    _, runner, meta = load_run(out)
-    assert meta["hparams"] == hp and int(runner.update) == 2
+    shutil.copytree(reference, out)
     with pytest.raises(UsageError, match="hparams"):
-        run(Args(out=out, preset="test", updates=2, resume=True, progress=False))
+        run(Args(out=out, preset="test", seed=5, resume=True, progress=False), hparams=HParams(lr=5e-4))

@@ -131,3 +131,14 @@ def test_vice_stations_are_interchangeable_without_ids(vice_ids):
     same = np.allclose(logits_s[:, 1:], logits[:, swap][:, 1:], atol=1e-6) and \
         np.allclose(q_s[:, 1:], q[:, swap][:, 1:], atol=1e-6)
     assert same == (not vice_ids)
+
+
+def test_presets_record_their_hparams():
+    """config.json records each preset's HParams (the paper presets keep more entropy)."""
+    from dpdjax.cli import Args, config_dict
+    from dpdjax.train import PRESETS, preset_hparams
+    assert preset_hparams("paper").ent_coef == 0.03 and preset_hparams("smoke") == HParams()
+    for name in ("paper", "smoke"):
+        rec = config_dict(PRESETS[name], Args(out="x", preset=name))["hparams"]
+        assert rec == {k: float(v) for k, v in preset_hparams(name).__dict__.items()}, name
+    assert PRESETS["paper"].vice_ids is False and PRESETS["paper"].env.n_actions == 33
