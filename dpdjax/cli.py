@@ -59,12 +59,17 @@ def params_digest(params) -> str:
     return h.hexdigest()
 
 
+def hparams_dict(hp) -> dict:
+    """HParams as JSON: field name -> float."""
+    return {f.name: float(getattr(hp, f.name)) for f in dataclasses.fields(hp)}
+
+
 def config_dict(config, args: Args, hparams=None) -> dict:
     """DIR/config.json: the TrainConfig, preset, seed, comm and the HParams (floats)."""
     from dpdjax.train import preset_hparams
     hp = preset_hparams(args.preset) if hparams is None else hparams
     return dict(train=_jsonable(dataclasses.asdict(config)), preset=args.preset, seed=args.seed,
-                comm=not args.no_comm, hparams={f.name: float(getattr(hp, f.name)) for f in dataclasses.fields(hp)})
+                comm=not args.no_comm, hparams=hparams_dict(hp))
 
 
 def _jsonable(x):

@@ -32,6 +32,7 @@ import numpy as np
 
 from dpdjax.baselines import (bound_of, circle_geometry, feasible_uniform, optimize_ga, optimize_geometry,
                               optimize_pso)
+from dpdjax.cli import hparams_dict
 from dpdjax.env import EnvConfig, EnvParams
 from dpdjax.physics import World
 from dpdjax.train import (PRESETS, HParams, TrainConfig, Trajectory, broadcast_world, evaluate,
@@ -233,8 +234,6 @@ def variant_hparams(preset: Preset, variant: str) -> HParams:
     return preset.hparams.replace(**VARIANTS[variant][1])
 
 
-def hparams_dict(hp: HParams) -> dict:
-    return {f.name: float(getattr(hp, f.name)) for f in dataclasses.fields(hp)}
 
 
 def save_json(path: Path, obj) -> None:
@@ -325,30 +324,22 @@ def _guard_in_progress(directory: Path, quiet_minutes: float = 15.0) -> None:
 
 
 def cli_run(runs: Path, variant: str, seed: int) -> TrainedRun:
-    """RUNS/paper_{comm,naive}_s{seed}; trained (or resumed) with ``dpdjax.cli.run`` if it has
-    no summary.json; a finished run of another config (e.g. an older paper preset) is refused."""
-    from dpdjax.cli import Args, config_dict, run
+    """RUNS/paper_{comm,naive}_s{seed}: the CLI's paper preset (:func:`train_run_dir`), trained
+    or resumed if it has no summary.json; a finished run of another config is refused."""
     comm, _ = VARIANTS[variant]
     directory = Path(runs) / f"paper_{variant}_s{seed}"
-    if (directory / "summary.json").exists():
-        expected = config_dict(dataclasses.replace(PRESETS["paper"], comm=comm),
-                               Args(out=str(directory), preset="paper", seed=seed, no_comm=not comm))
-        if json.loads((directory / "config.json").read_text()) != expected:
-            raise RuntimeError(f"{directory} holds a run of another config than the current paper preset; "
-                               "move it away or pass another --runs")
-    else:
-        resume = (directory / "checkpoints").is_dir() and any((directory / "checkpoints").iterdir())
-        if directory.exists():
-            _guard_in_progress(directory)
-        print(f"training {directory} ({'resuming' if resume else 'new'}; ~10 min on 2 cores)", flush=True)
-        run(Args(out=str(directory), preset="paper", seed=seed, no_comm=not comm, resume=resume, progress=False))
+    if not (directory / "summary.json").exists():
+        print(f"training {directory} (~10 min on 2 cores; resumable)", flush=True)
+    train_run_dir(directory, dataclasses.replace(PRESETS["paper"], comm=comm), preset_hparams("paper"), seed,
+                  preset="paper")
     return load_trained(directory, variant)
 
 
 def train_run_dir(directory: Path, config: TrainConfig, hparams: HParams, seed: int, *, preset: str) -> None:
     """Train a config with given HParams into a run directory with the CLI's own loop
     (:func:`dpdjax.cli.run`: orbax checkpoints per chunk, metrics.jsonl, summary.json);
-    resumes from the latest checkpoint, and does nothing if summary.json exists."""
+    resumes from the latest checkpoint, refuses a directory another process is writing, and
+    does nothing if summary.json exists (a finished run of another config or HParams is refused)."""
     from dpdjax.cli import Args, config_dict, run
     directory = Path(directory)
     args = Args(out=str(directory), preset=preset, seed=seed, no_comm=not config.comm, progress=False)
@@ -356,9 +347,11 @@ def train_run_dir(directory: Path, config: TrainConfig, hparams: HParams, seed: 
         saved = json.loads((directory / "config.json").read_text())
         if saved != config_dict(config, args, hparams):
             raise RuntimeError(f"{directory} holds a finished run of another config or HParams; "
-                               "remove it or use another --cache")
+                               "move it away or use another --runs / --cache")
         return
     resume = (directory / "checkpoints").is_dir() and any((directory / "checkpoints").iterdir())
+    if directory.exists():
+        _guard_in_progress(directory)
     run(dataclasses.replace(args, resume=resume), config=config, hparams=hparams)
 
 
