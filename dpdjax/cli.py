@@ -1,25 +1,33 @@
-"""The training script: chunked jitted training with orbax checkpoints, resume, and a summary.
+"""The command line: ``dpdjax train|baselines|evaluate ...`` (console script ``dpdjax``).
 
-    python -m dpdjax.train --preset {smoke,paper} --seed N --out DIR [--resume] [--no-comm]
+    python -m dpdjax.train --preset {smoke,paper,...} --seed N --out DIR [--resume] [--no-comm]
+    python -m dpdjax.baselines --stations 3 --out DIR
+    dpdjax evaluate --run DIR --out DIR
 
-Writes DIR/config.json (refused on --resume if it differs), DIR/checkpoints/ (orbax, one per
-chunk), DIR/metrics.jsonl (one line per chunk), DIR/summary.json and DIR/learning_curve.png.
+Every command checks every flag before any work starts (a one-line error naming the flag, exit
+status 2) and stops cleanly on Ctrl-C / SIGTERM (one line, exit 130 / 143). The work itself is
+in the library: :func:`dpdjax.training_run.train_run`, :mod:`dpdjax.baselines.command`,
+:func:`dpdjax.evaluation.evaluate`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import os
-import shutil
+import shlex
 import sys
-import time
-import warnings
 from typing import Literal, Optional
 
 import jax
-import numpy as np
+
+from dpdjax.baselines.command import main as baselines_main
+from dpdjax.cliutil import INT32_SEED, check_ranges, one_line_errors, parse
+from dpdjax.config import PRESETS, HParams, TrainConfig, get_preset
+from dpdjax.evaluation import evaluate_run_dir
+from dpdjax.signals import exit_status, interruptible, signal_name
+from dpdjax.training_run import Stopped, train_run
+
+PresetName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,17 +36,16 @@ class Args:
 
     out: str
     """run directory (created; checkpoints, metrics, summary and plots go here)"""
-    preset: Literal["smoke", "paper", "paper_random", "test"] = "paper"
-    """training preset: smoke (a minute), paper (the paper's scenario, ~11 minutes on 2 cores), paper_random (the
-    paper's scenario on random maps with a random emitter), test (seconds)"""
+    preset: PresetName = "paper"
+    """training preset: """ + "; ".join(f"{p.name} ({p.description})" for p in PRESETS.values())
     seed: int = 0
-    """PRNG seed of the run"""
+    """PRNG seed of the run (0 <= seed < 2^32)"""
     resume: bool = False
     """continue from the latest checkpoint in --out"""
     no_comm: bool = False
     """naive agents: the central station sends no message (the paper's ablation)"""
     updates: Optional[int] = None
-    """override the preset's number of updates"""
+    """override the preset's number of updates (>= 1)"""
     progress: bool = True
     """show a progress bar"""
     devices: Optional[int] = None
@@ -47,333 +54,115 @@ class Args:
     """multi-host: call jax.distributed.initialize() first (run the same command on every host)"""
 
 
-class UsageError(Exception):
-    """A bad flag, preset or path: reported in one line, exit status 2."""
+TRAIN_RANGES = {"seed": INT32_SEED, "updates": (1, None), "devices": (1, None)}
 
 
-def params_digest(params) -> str:
-    """sha256 over the bytes of every parameter leaf, in tree order."""
-    h = hashlib.sha256()
-    for leaf in jax.tree.leaves(params):
-        h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
-    return h.hexdigest()
+def resume_command(args: Args) -> str:
+    """The command that continues the run of ``args``."""
+    words = [sys.executable.rsplit("/", 1)[-1], "-m", "dpdjax.train", "--preset", args.preset, "--seed",
+             str(args.seed), "--out", args.out, "--resume"]
+    if args.no_comm:
+        words.append("--no-comm")
+    if args.updates is not None:
+        words += ["--updates", str(args.updates)]
+    if args.devices is not None:
+        words += ["--devices", str(args.devices)]
+    return shlex.join(words)
 
 
-def hparams_dict(hp) -> dict:
-    """HParams as JSON: field name -> float."""
-    return {f.name: float(getattr(hp, f.name)) for f in dataclasses.fields(hp)}
-
-
-def config_dict(config, args: Args, hparams=None) -> dict:
-    """DIR/config.json: the TrainConfig, preset, seed, comm and the HParams (floats)."""
-    from dpdjax.train import preset_hparams
-    hp = preset_hparams(args.preset) if hparams is None else hparams
-    return dict(train=_jsonable(dataclasses.asdict(config)), preset=args.preset, seed=args.seed,
-                comm=not args.no_comm, hparams=hparams_dict(hp))
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    return x
-
-
-def _manager(directory: str):
-    import orbax.checkpoint as ocp
-    options = ocp.CheckpointManagerOptions(max_to_keep=3, create=True, enable_async_checkpointing=False,
-                                           cleanup_tmp_directories=True)
-    return ocp.CheckpointManager(os.path.abspath(directory), options=options)
-
-
-def restore_latest(manager, abstract_state):
-    """Restore the newest readable checkpoint; fall back to older ones with a warning."""
-    import orbax.checkpoint as ocp
-    steps = sorted(manager.all_steps(), reverse=True)
-    if not steps:
-        raise UsageError(f"--resume: no checkpoint in {manager.directory}")
-    for i, step in enumerate(steps):
-        try:
-            state = manager.restore(step, args=ocp.args.StandardRestore(abstract_state))
-            if i:
-                warnings.warn(f"latest checkpoint(s) {steps[:i]} unreadable; resumed from step {step} "
-                              "and removed them")
-                for bad in steps[:i]:
-                    shutil.rmtree(os.path.join(str(manager.directory), str(bad)), ignore_errors=True)
-                manager.reload()
-            return step, state
-        except Exception as e:  # corrupt or partial checkpoint
-            warnings.warn(f"checkpoint {step} unreadable ({type(e).__name__}: {str(e)[:120]}); trying older")
-    raise UsageError(f"--resume: no readable checkpoint in {manager.directory} (tried {steps})")
-
-
-CLUMP_M = 500.0  # m: two stations closer than this share one position (the gaps on the 1 km ring are ~1.7 km apart)
-
-
-def min_separation(stations: np.ndarray) -> np.ndarray:
-    """Smallest distance between two stations of each geometry.  [..., L, 2] m -> [...] m."""
-    d = np.linalg.norm(stations[..., :, None, :] - stations[..., None, :, :], axis=-1)
-    L = stations.shape[-2]
-    return np.min(np.where(np.eye(L, dtype=bool), np.inf, d), axis=(-1, -2))
-
-
-def config_from_dict(d: dict):
-    """Rebuild a :class:`~dpdjax.train.TrainConfig` from its ``dataclasses.asdict`` form
-    (as stored under ``"train"`` in DIR/config.json)."""
-    from dpdjax.env import EnvConfig
-    from dpdjax.train import TrainConfig
-    env = dict(d["env"])
-    env["distances"] = tuple(env["distances"])
-    return TrainConfig(**dict(d, env=EnvConfig(**env)))
-
-
-def load_run(directory: str, step: Optional[int] = None):
-    """Load a training run written by ``python -m dpdjax.train``.
-
-    Args:
-      directory: the run's ``--out`` directory.
-      step: the checkpoint (update count) to load; default the latest readable one.
-
-    Returns:
-      (config, runner, meta): the :class:`~dpdjax.train.TrainConfig`, the restored
-      :class:`~dpdjax.train.RunnerState` (``runner.params`` are the networks' parameters) and
-      a dict with ``step``, ``seed``, ``preset``, ``comm``, ``hparams`` (the
-      :class:`~dpdjax.train.HParams` it was trained with; defaults for runs written before
-      they were recorded) and the metrics rows read so far.
-
-    Example:
-      >>> config, runner, meta = load_run("runs/paper")
-      >>> traj, rand = evaluate(config, runner.params)
-    """
-    import orbax.checkpoint as ocp
-
-    from dpdjax.train import HParams, init_runner, make_learner
-
-    cfg_path = os.path.join(directory, "config.json")
-    if not os.path.exists(cfg_path):
-        raise UsageError(f"run directory: {cfg_path} not found")
-    with open(cfg_path) as f:
-        saved = json.load(f)
-    config = config_from_dict(saved["train"])
-    abstract = init_runner(make_learner(config), jax.random.PRNGKey(saved["seed"]), HParams())
-    manager = _manager(os.path.join(directory, "checkpoints"))
-    if step is None:
-        step, runner = restore_latest(manager, abstract)
-    else:
-        if step not in manager.all_steps():
-            raise UsageError(f"step: no checkpoint {step} in {directory} (have {sorted(manager.all_steps())})")
-        runner = manager.restore(step, args=ocp.args.StandardRestore(abstract))
-    rows = _read_metrics(os.path.join(directory, "metrics.jsonl"), step)
-    hparams = HParams(**saved.get("hparams", {}))
-    return config, runner, dict(step=step, seed=saved["seed"], preset=saved["preset"], comm=saved["comm"],
-                                hparams=hparams, metrics=rows)
-
-
-def _read_metrics(path: str, max_update: int):
-    rows = []
-    if os.path.exists(path):
-        with open(path) as f:
-            for line in f:
-                line = line.strip()
-                if not line:
-                    continue
-                try:
-                    row = json.loads(line)
-                except json.JSONDecodeError:
-                    break  # a line cut by a kill: everything after it is redone
-                if row["update_end"] <= max_update:
-                    rows.append(row)
-    return rows
-
-
-def _write_metrics(path: str, rows):
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        for r in rows:
-            f.write(json.dumps(r) + "\n")
-    os.replace(tmp, path)
-
-
-def plot_learning_curve(path: str, rows, title: str):
-    from dpdjax.plotting import new_figure
-    ret = np.concatenate([r["episode_return"] for r in rows])
-    fb = np.concatenate([r["final_bound"] for r in rows])
-    ib = np.concatenate([r["ib_loss"] for r in rows])
-    x = np.arange(1, len(ret) + 1)
-    fig = new_figure(figsize=(7, 7.5))
-    axes = fig.subplots(3, 1, sharex=True)
-    axes[0].plot(x, ret)
-    axes[0].set_ylabel("episode return")
-    axes[1].plot(x, fb)
-    axes[1].set_yscale("log")
-    axes[1].set_ylabel("final bound (m)")
-    axes[2].plot(x, ib)
-    axes[2].set_ylabel("IB loss")
-    axes[2].set_xlabel("update")
-    axes[0].set_title(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-
-
-def run(args: Args, *, config=None, hparams=None) -> dict:
+def run(args: Args, *, config: TrainConfig | None = None, hparams: HParams | None = None, guard=None) -> dict:
     """Train into ``args.out`` and return the summary (also written to DIR/summary.json).
 
     Args:
       args: the command line.
-      config: a :class:`~dpdjax.train.TrainConfig` to train instead of the preset's (for
-        experiments; ``args.preset`` is still recorded, and ``--no-comm`` / ``--updates`` still
-        apply on top).
-      hparams: the traced :class:`~dpdjax.train.HParams` (default: the preset's,
-        :func:`~dpdjax.train.preset_hparams`); recorded in DIR/config.json, so ``--resume`` and
-        :func:`load_run` get them back.
+      config: a :class:`~dpdjax.config.TrainConfig` to train instead of the preset's
+        (``args.preset`` is still recorded, and ``--no-comm`` / ``--updates`` still apply).
+      hparams: the traced :class:`~dpdjax.config.HParams` (default: the preset's); recorded
+        in DIR/config.json, so ``--resume`` and :func:`~dpdjax.runio.load_run` get them back.
+      guard: the :class:`~dpdjax.signals.Guard` of an enclosing ``interruptible()`` block.
     """
+    check_ranges(args, TRAIN_RANGES)
     if args.distributed:  # before anything touches a device
         jax.distributed.initialize()
-    import orbax.checkpoint as ocp
-
-    from dpdjax.train import PRESETS, evaluate, init_runner, make_chunk, make_learner, preset_hparams
-
-    if args.preset not in PRESETS:
-        raise UsageError(f"--preset: must be one of {sorted(PRESETS)}, got {args.preset!r}")
-    config = PRESETS[args.preset] if config is None else config
+    preset = get_preset(args.preset)
+    config = preset.config if config is None else config
     config = dataclasses.replace(config, comm=not args.no_comm)
-    hp = preset_hparams(args.preset) if hparams is None else hparams
     if args.updates is not None:
-        if args.updates < 1:
-            raise UsageError(f"--updates: must be >= 1, got {args.updates}")
         config = dataclasses.replace(config, n_updates=args.updates)
-    n_dev = jax.device_count() if args.devices is None else args.devices
-    if not 1 <= n_dev <= jax.device_count():
-        raise UsageError(f"--devices: must be in [1, {jax.device_count()}], got {n_dev}")
-    out = args.out
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise UsageError(f"--out: {out} exists and is not a directory")
-    cfg_path = os.path.join(out, "config.json")
-    ckpt_dir = os.path.join(out, "checkpoints")
-    metrics_path = os.path.join(out, "metrics.jsonl")
-    cfg_json = config_dict(config, args, hp)
-    if args.resume:
-        if not os.path.exists(cfg_path):
-            raise UsageError(f"--resume: {cfg_path} not found (nothing to resume)")
-        with open(cfg_path) as f:
-            saved = json.load(f)
-        if saved != cfg_json:
-            diff = sorted(k for k in set(saved) | set(cfg_json) if saved.get(k) != cfg_json.get(k))
-            raise UsageError(f"--resume: {out} was written with another config (differs in {diff}); "
-                             "use a new --out or the same flags")
-    else:
-        if os.path.exists(ckpt_dir) and os.listdir(ckpt_dir):
-            raise UsageError(f"--out: {out} already holds a run; pass --resume or choose a new directory")
-    try:
-        os.makedirs(out, exist_ok=True)
-    except OSError as e:
-        raise UsageError(f"--out: cannot create {out}: {e.strerror}") from None
-    tmp = cfg_path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(cfg_json, f, indent=2)
-    os.replace(tmp, cfg_path)
-
-    from dpdjax.sharding import episode_mesh, replicate, to_host
-    mesh = episode_mesh(n_dev) if n_dev > 1 else None
-    primary = jax.process_index() == 0
-    learner = make_learner(config, mesh)
-    runner = replicate(init_runner(learner, jax.random.PRNGKey(args.seed), hp), mesh)
-    manager = _manager(ckpt_dir)
-    rows = []
-    if args.resume:
-        step, runner = restore_latest(manager, runner)
-        rows = _read_metrics(metrics_path, step)
-    start_update = int(runner.update)
-
-    chunk = make_chunk(config, config.chunk_updates, mesh)
-    last = config.n_updates % config.chunk_updates
-    last_chunk = make_chunk(config, last, mesh) if last else chunk
-    bar = None
-    if args.progress:
-        from tqdm import tqdm
-        bar = tqdm(total=config.n_updates, initial=start_update, unit="upd", dynamic_ncols=True,
-                   desc=f"{args.preset}{'' if config.comm else ' (naive)'}")
-    t_start = time.perf_counter()
-    wall_prev = sum(r["wall_s"] for r in rows)
-    while int(runner.update) < config.n_updates:
-        remaining = config.n_updates - int(runner.update)
-        fn = chunk if remaining >= config.chunk_updates else last_chunk
-        t0 = time.perf_counter()
-        runner, metrics = fn(runner, hp)
-        metrics = to_host(metrics)
-        wall = time.perf_counter() - t0
-        n_done = int(runner.update)
-        n_chunk = len(metrics["final_bound"])
-        row = dict(update_end=n_done, updates=n_chunk, wall_s=wall,
-                   env_steps=n_done * config.env_steps_per_update,
-                   env_steps_per_s=n_chunk * config.env_steps_per_update / wall,
-                   **{k: np.asarray(v).tolist() for k, v in metrics.items()})
-        rows.append(row)
-        if primary:
-            _write_metrics(metrics_path, rows)
-        manager.save(n_done, args=ocp.args.StandardSave(runner))  # atomic: tmp dir, then rename
-        manager.wait_until_finished()
-        if bar is not None:
-            bar.update(n_chunk)
-            bar.set_postfix({"env-steps/s": f"{row['env_steps_per_s']:,.0f}",
-                             "bound": f"{np.mean(metrics['final_bound']):.2f} m",
-                             "return": f"{np.mean(metrics['episode_return']):.1f}"})
-    if bar is not None:
-        bar.close()
-    train_wall = wall_prev + time.perf_counter() - t_start
-
-    # EVALUATION on fixed starts: trained (greedy), random policy, initial geometry.
-    t0 = time.perf_counter()
-    traj, rand = to_host(evaluate(config, runner.params, mesh=mesh))
-    init_b = traj.prev_bounds[0]
-    sep = min_separation(np.asarray(traj.stations[-1]))
-    final_b = np.asarray(traj.bounds[-1])
-    summary = dict(
-        final_bound_m=float(final_b.mean()),
-        final_bound_std_m=float(final_b.std()),
-        final_bound_median_m=float(np.median(final_b)),
-        random_bound_m=float(np.asarray(rand.bounds[-1]).mean()),
-        initial_bound_m=float(np.asarray(init_b).mean()),
-        final_stations_in_low_snr=float(np.asarray(traj.in_low_snr[-1]).mean()),
-        final_min_separation_m=float(sep.mean()),
-        final_clumped_fraction=float((sep < CLUMP_M).mean()),
-        params_digest=params_digest(to_host(runner.params)),
-        wall_time_s=train_wall,
-        eval_wall_s=time.perf_counter() - t0,
-        env_steps=int(runner.update) * config.env_steps_per_update,
-        updates=int(runner.update),
-        eval_episodes=config.eval_episodes,
-        device=str(jax.devices()[0]),
-        n_devices=n_dev,
-        config=cfg_json,
-    )
-    if not primary:  # multi-host: process 0 writes the files
-        return summary
-    tmp = os.path.join(out, "summary.json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(summary, f, indent=2)
-    os.replace(tmp, os.path.join(out, "summary.json"))
-    np.savez_compressed(os.path.join(out, "eval_trajectories.npz"), stations=np.asarray(traj.stations[:, :16]),
-                        bounds=np.asarray(traj.bounds), random_bounds=np.asarray(rand.bounds))
-    plot_learning_curve(os.path.join(out, "learning_curve.png"), rows,
-                        f"{args.preset} preset, seed {args.seed}, {'with messages' if config.comm else 'naive'}")
-    return summary
+    return train_run(args.out, config, preset.hparams if hparams is None else hparams, preset=args.preset,
+                     seed=args.seed, resume=args.resume, progress=args.progress, n_devices=args.devices, guard=guard)
 
 
 def train_main(argv=None) -> int:
-    from dpdjax.cliutil import parse
+    """``python -m dpdjax.train``: returns the exit status."""
     try:
         args = parse(Args, argv)
     except SystemExit as e:
         return int(e.code) if isinstance(e.code, int) else 2
+    with interruptible() as guard, one_line_errors() as status:
+        try:
+            summary = run(args, guard=guard)
+        except Stopped as s:
+            where = (f"latest checkpoint {s.checkpoint}; resume with: {resume_command(args)}" if s.checkpoint else
+                     f"no checkpoint was written; start again with the same command")
+            print(f"stopped by {signal_name(s.signum)} after update {s.update}: {where}", file=sys.stderr)
+            return exit_status(s.signum)
+        print(f"final bound {summary['final_bound_m']:.3f} m (random policy {summary['random_bound_m']:.3f} m, "
+              f"initial {summary['initial_bound_m']:.3f} m) | {summary['env_steps']:,} env steps in "
+              f"{summary['wall_time_s']:.0f} s | digest {summary['params_digest'][:12]}")
+        print(f"wrote {os.path.join(args.out, 'summary.json')}, learning_curve.png, metrics.jsonl, checkpoints/")
+        return 0
+    return status.code
+
+
+# ---------------------------------------------------------------------------------------
+# EVALUATE
+# ---------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class EvaluateArgs:
+    """Evaluate a trained run on its evaluation episodes (greedy policy and random policy)."""
+
+    run: str
+    """the training run directory (python -m dpdjax.train --out)"""
+    out: str
+    """output directory (created): evaluation.json and evaluation.png"""
+    step: Optional[int] = None
+    """the checkpoint (update count) to evaluate (default: the latest readable one; >= 1)"""
+    episodes: Optional[int] = None
+    """evaluation episodes (default: the run's eval_episodes; >= 1)"""
+
+
+EVALUATE_RANGES = {"step": (1, None), "episodes": (1, None)}
+
+
+def evaluate_main(argv=None) -> int:
+    """``dpdjax evaluate``: writes OUT/evaluation.json (fields final_bound_m, random_bound_m,
+    initial_bound_m, ..., n_episodes) and OUT/evaluation.png (map, trajectories)."""
     try:
-        summary = run(args)
-    except (UsageError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(f"final bound {summary['final_bound_m']:.3f} m (random policy {summary['random_bound_m']:.3f} m, "
-          f"initial {summary['initial_bound_m']:.3f} m) | {summary['env_steps']:,} env steps in "
-          f"{summary['wall_time_s']:.0f} s | digest {summary['params_digest'][:12]}")
-    print(f"wrote {os.path.join(args.out, 'summary.json')}, learning_curve.png, metrics.jsonl, checkpoints/")
-    return 0
+        args = parse(EvaluateArgs, argv)
+    except SystemExit as e:
+        return int(e.code) if isinstance(e.code, int) else 2
+    with interruptible(), one_line_errors() as status:
+        check_ranges(args, EVALUATE_RANGES)
+        result = evaluate_run_dir(args.run, args.out, step=args.step, episodes=args.episodes)
+        print(f"final bound {result['final_bound_m']:.3f} m over {result['n_episodes']} episodes "
+              f"(random policy {result['random_bound_m']:.3f} m); wrote {args.out}/evaluation.json, evaluation.png")
+        return 0
+    return status.code
+
+
+COMMANDS = {"train": train_main, "baselines": baselines_main, "evaluate": evaluate_main}
+
+
+def main(argv=None) -> int:
+    """``dpdjax COMMAND [FLAGS]``; ``dpdjax COMMAND --help`` lists a command's flags."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or argv[0] not in COMMANDS:
+        got = f", got {argv[0]!r}" if argv and argv[0] not in ("-h", "--help") else ""
+        print(f"usage: dpdjax {{{','.join(COMMANDS)}}} [FLAGS]{got}", file=sys.stderr if got else sys.stdout)
+        return 2 if got or not argv else 0
+    return COMMANDS[argv[0]](argv[1:])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -151,11 +151,11 @@ def action_displacements(config: EnvConfig) -> Array:
     return jnp.concatenate([jnp.zeros((1, 2)), moves], 0)
 
 
-def known_scenario(world: World, stations: Array, noise_hat: Array, unknown: float = 0.0) -> Scenario:
+def known_scenario(world: World, stations: Array, noise_hat: Array, unknown: float = float("nan")) -> Scenario:
     """What the stations know: geometry, array axes, waveform and their own noise estimates.
 
-    The emitter and the gains are unknown: they are filled with ``unknown`` (the tests pass
-    NaN, so any use of them would poison the observations).
+    The emitter and the gains are unknown: they are filled with ``unknown`` (NaN by default,
+    so any computation that read them would poison the observations visibly).
     """
     L = stations.shape[0]
     return Scenario(stations=stations, array_angles=world.array_angles(stations),
@@ -224,12 +224,21 @@ class LocationEnv:
         """r = -log10(min(bound, cap) / 1 m)."""
         return -jnp.log10(jnp.minimum(bound, self.config.bound_cap))
 
-    def _sense(self, key: Array, world: World, truth: Scenario):
-        """Sample what the stations intercept in the true scenario, and what they know."""
+    def sense(self, key: Array, world: World, truth: Scenario) -> Tuple[Array, Scenario]:
+        """Sample what the stations intercept in the true scenario (their DPD statistics
+        u [L, J, M]) and what they know (:func:`known_scenario`)."""
         u, noise_hat = sample_statistic(key, truth)
         return u, known_scenario(world, truth.stations, noise_hat)
 
-    def _observe(self, u, known, t, estimate, world) -> Observation:
+    def track(self, u: Array, known: Scenario, estimate: Array, world: World) -> Array:
+        """The central station's warm-started DPD tracker: ``n_track`` Newton steps from the last
+        estimate [2] m (kept if the step fails)."""
+        h = world.half_extent
+        new = refine(u, known, estimate, radius=200.0, n_iter=self.config.n_track, bounds=((-h, h), (-h, h)))
+        return jnp.where(jnp.all(jnp.isfinite(new)), new, estimate)
+
+    def observe(self, u: Array, known: Scenario, t: Array, estimate: Array, world: World) -> Observation:
+        """The agents' observations from the statistics, the step and the DPD estimate."""
         feats = agent_features(u, known, t, t_max=self.config.t_max, half_extent=world.half_extent)
         central = jnp.concatenate([feats.ravel(), estimate / world.half_extent])
         return Observation(agents=feats, central=central)
@@ -240,28 +249,25 @@ class LocationEnv:
         k_start, k_sense = jax.random.split(key)
         stations = self.sample_starts(k_start, world)
         truth = world.scenario(stations)  # built once: signals and reward share it
-        u, known = self._sense(k_sense, world, truth)
+        u, known = self.sense(k_sense, world, truth)
         h = world.half_extent
         estimate = estimate_from_statistic(u, known, bounds=((-h, h), (-h, h)),
                                            resolution=self.config.reset_resolution, n_refine=6)
         t = jnp.zeros((), jnp.int32)
         state = EnvState(stations=stations, estimate=estimate, t=t, bound=error_bound(truth))
-        return self._observe(u, known, t, estimate, world), state
+        return self.observe(u, known, t, estimate, world), state
 
     def step(self, key: Array, state: EnvState, actions: Array, params: EnvParams
              ) -> Tuple[Observation, EnvState, Array, Array, Dict[str, Array]]:
         world = params.world
         stations = self.move(state.stations, actions, world)
         truth = world.scenario(stations)
-        u, known = self._sense(key, world, truth)
-        h = world.half_extent
-        estimate = refine(u, known, state.estimate, radius=200.0, n_iter=self.config.n_track,
-                          bounds=((-h, h), (-h, h)))
-        estimate = jnp.where(jnp.all(jnp.isfinite(estimate)), estimate, state.estimate)
+        u, known = self.sense(key, world, truth)
+        estimate = self.track(u, known, state.estimate, world)
         t = state.t + 1
         bound = error_bound(truth)
         new_state = EnvState(stations=stations, estimate=estimate, t=t, bound=bound)
-        obs = self._observe(u, known, t, estimate, world)
+        obs = self.observe(u, known, t, estimate, world)
         done = t >= self.config.t_max
         info = {
             "bound": bound,
@@ -269,3 +275,21 @@ class LocationEnv:
             "in_low_snr": world.in_low_snr(stations),
         }
         return obs, new_state, self.reward(bound), done, info
+
+
+def random_rollout(env: LocationEnv, params: EnvParams, key: Array, *, n_envs: int, steps: int) -> Array:
+    """``n_envs`` episodes of ``steps`` steps under the uniform random policy, every episode on
+    ``params``' world; returns the mean reward per step [steps]. Observations and the DPD
+    estimate are consumed, so that XLA cannot drop them as dead code (for throughput
+    measurements: one env-step is one step of one episode). Jit it with static sizes."""
+    k0, key = jax.random.split(key)
+    obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k0, n_envs), params)
+
+    def body(state, k):
+        ka, ks = jax.random.split(k)
+        a = jax.random.randint(ka, (n_envs, env.config.n_stations), 0, env.config.n_actions)
+        obs, state, r, done, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(jax.random.split(ks, n_envs),
+                                                                               state, a, params)
+        return state, r.mean() + 0.0 * (obs.central.sum() + obs.agents.sum() + state.estimate.sum())
+
+    return jax.lax.scan(body, state, jax.random.split(key, steps))[1]

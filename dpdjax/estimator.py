@@ -110,7 +110,7 @@ def _cost_weighted(y: Array, scenario: Scenario, points: Array) -> Array:
     return jnp.sum(jnp.real(beam) ** 2 + jnp.imag(beam) ** 2, axis=-1)
 
 
-def delay_table(y: Array, scenario: Scenario, oversample: int = 16) -> Array:
+def delay_table(y: Array, oversample: int = 16) -> Array:
     """Tabulate sum_j y[l,j,m] exp(i 2 pi (freqs[j] - freqs[0]) tau) on tau_n = n / (N df).
 
     One zero-padded FFT per (station, element), N = oversample * J, covering one delay period
@@ -128,7 +128,7 @@ def _cost_weighted_fft(y: Array, scenario: Scenario, points: Array, oversample: 
     table is needed. Linear interpolation at oversample 16 is accurate to ~0.5% (the grid
     search only ranks points; refinement uses the exact sum).
     """
-    table = delay_table(y, scenario, oversample)  # [L, N, M]
+    table = delay_table(y, oversample)  # [L, N, M]
     L, n, M = table.shape
     df = scenario.freqs[1] - scenario.freqs[0] if scenario.n_bins > 1 else jnp.asarray(1.0, points.dtype)
     r, steer_conj = _ranges_and_steering(scenario, points)

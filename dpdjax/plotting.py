@@ -65,3 +65,25 @@ def save_map(path, world, **kwargs):
     fig.colorbar(im, ax=ax, label="noise rise (dB)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
+
+
+def plot_learning_curve(path, rows, title: str):
+    """Training curves of a run's metrics rows (``metrics.jsonl``): episode return of the
+    training rollouts, their final-step bound, and the IB loss, per update. Saved as PNG."""
+    ret = np.concatenate([r["episode_return"] for r in rows])
+    fb = np.concatenate([r["final_bound"] for r in rows])
+    ib = np.concatenate([r["ib_loss"] for r in rows])
+    x = np.arange(1, len(ret) + 1)
+    fig = new_figure(figsize=(7, 7.5))
+    axes = fig.subplots(3, 1, sharex=True)
+    axes[0].plot(x, ret)
+    axes[0].set_ylabel("episode return\n(training rollouts)")
+    axes[1].plot(x, fb)
+    axes[1].set_yscale("log")
+    axes[1].set_ylabel("final bound (m)\n(training rollouts)")
+    axes[2].plot(x, ib)
+    axes[2].set_ylabel("IB loss")
+    axes[2].set_xlabel("update")
+    axes[0].set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)

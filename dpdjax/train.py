@@ -2,23 +2,26 @@
 
 ``make_train(config)`` returns a pure ``train(key, hparams)``: a ``lax.scan`` over updates,
 each a vmapped rollout of ``n_envs`` episodes (a ``lax.scan`` over ``t_max`` steps) followed
-by ``n_epochs`` x ``n_minibatches`` gradient steps on
+by ``n_epochs`` x ``n_minibatches`` gradient steps (:func:`gradient_step`) on
 
     L = L_actor + vf_coef (L_TD + lambda L_IB)                          (eqs. 20, 23, 24-26)
 
-It is jittable and vmappable over seeds and over the traced :class:`HParams`. The CLI runs the
-same update in jitted chunks with orbax checkpoints between them:
-
-    python -m dpdjax.train --preset {smoke,paper} --seed N --out DIR [--resume] [--no-comm]
+It is jittable and vmappable over seeds and over the traced :class:`~dpdjax.config.HParams`.
+``make_chunk`` runs the same scan for a fixed number of updates, jitted, so that a run can be
+checkpointed between chunks (:mod:`dpdjax.training_run`). The command line is
+``python -m dpdjax.train`` (:mod:`dpdjax.cli`).
 
 Each update's rollout starts fresh episodes (``t_max`` steps, all environments in step), so a
-rollout is exactly one episode per environment.
+rollout is exactly one episode per environment. The learner's design and its departures from
+the paper are in docs/design.md (sections 7 and 8).
 """
 
-from __future__ import annotations
+if __name__ == "__main__":  # python -m dpdjax.train: run the CLI on the package's module, not this copy
+    import sys
 
-import dataclasses
-import functools
+    from dpdjax.cli import train_main
+    sys.exit(train_main())
+
 from typing import Any, Dict, NamedTuple, Tuple
 
 import jax
@@ -31,154 +34,12 @@ from dpdjax.agents.losses import counterfactual_advantage, lambda_returns, polic
 from dpdjax.agents.messaging import gaussian_kl, message_size, sample_message
 from dpdjax.agents.mixer import vdn_mix
 from dpdjax.agents.networks import AgentNetworks, make_networks
-from dpdjax.env import EnvConfig, EnvParams, LocationEnv, Observation
+from dpdjax.config import HParams, TrainConfig
+from dpdjax.env import EnvParams, LocationEnv, Observation
 from dpdjax.physics import World
 from dpdjax.sharding import check_divisible, shard_episodes
 
 Array = jax.Array
-
-
-# ---------------------------------------------------------------------------------------
-# CONFIGURATION
-# ---------------------------------------------------------------------------------------
-@struct.dataclass
-class HParams:
-    """Traced hyperparameters: sweep or vmap them without recompiling.
-
-    Attributes:
-      lr: Adam learning rate.
-      gamma: discount (eq. 16).
-      td_lambda: lambda of the TD(lambda) targets.
-      ent_coef: entropy bonus weight.
-      clip_eps: policy ratio clip.
-      vf_coef: weight of L_TD + lambda L_IB against the actor loss.
-      ib_lambda: lambda of eq. 23.
-      ib_beta: beta of eq. 22 (compression weight).
-      prior_std: s, the std of the message prior N(0, s^2).
-      max_grad_norm: global gradient-norm clip.
-    """
-
-    lr: float = 1e-3
-    gamma: float = 0.95
-    td_lambda: float = 0.8
-    ent_coef: float = 0.01
-    clip_eps: float = 0.2
-    vf_coef: float = 0.5
-    ib_lambda: float = 0.1
-    ib_beta: float = 0.01
-    prior_std: float = 1.0
-    max_grad_norm: float = 1.0
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    """Static training structure (shapes, loop lengths). Hashable.
-
-    Attributes:
-      env: the environment's static config (stations, t_max, actions).
-      n_envs: parallel episodes per update (>= 1).
-      n_updates: updates in total.
-      n_epochs, n_minibatches: gradient passes over each rollout (minibatches split envs).
-      hidden: GRU / MLP width.
-      message_dim: d, the message size (real numbers) before the bottleneck.
-      comm: send the central station's message (False: the paper's naive agents).
-      chunk_updates: updates per jitted chunk (one checkpoint per chunk).
-      eval_episodes: evaluation starts for the summary (fixed key ``eval_seed``).
-      random_worlds: draw a random map per environment each update (``World.random``);
-        evaluation then runs on held-out random maps (keys from ``eval_seed``).
-      random_emitter: with ``random_worlds``, the emitter is uniform in the central half of
-        each map (only the central station's DPD estimate reveals it).
-      n_regions: low-SNR bumps per random map.
-      shaping: learn from the potential-shaped reward (see :func:`shaped_rewards`).
-      advantage: "eq25", the paper's A_i = Q_i(a_i) - E_pi Q_i; or "gae", the TD(lambda)
-        return minus E_pi Q_tot, shared by all stations (a lower-variance team advantage).
-      vice_ids: give every station a one-hot station id (the shared networks can then learn a
-        fixed role per vice station). False: vice stations are interchangeable (identical
-        input but for their own observations and the message; only the central station is
-        marked), so one vice policy serves any number of vice stations, and vice stations can
-        tell their roles apart only from their own observations or the central station's message.
-    """
-
-    env: EnvConfig = EnvConfig()
-    n_envs: int = 256
-    n_updates: int = 200
-    n_epochs: int = 2
-    n_minibatches: int = 4
-    hidden: int = 64
-    message_dim: int = 8
-    comm: bool = True
-    chunk_updates: int = 20
-    eval_episodes: int = 256
-    eval_seed: int = 12345
-    random_worlds: bool = False
-    random_emitter: bool = False
-    n_regions: int = 8
-    advantage: str = "eq25_lambda"
-    shaping: bool = True
-    vice_ids: bool = True
-
-    def __post_init__(self):
-        def bad(field, msg):
-            raise ValueError(f"{field}: {msg}")
-        for name in ("n_envs", "n_updates", "n_epochs", "n_minibatches", "hidden", "message_dim",
-                     "chunk_updates", "eval_episodes", "n_regions"):
-            v = getattr(self, name)
-            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
-                bad(name, f"must be an integer >= 1, got {v!r}")
-        for name in ("comm", "random_worlds", "random_emitter", "shaping", "vice_ids"):
-            if not isinstance(getattr(self, name), bool):
-                bad(name, f"must be True or False, got {getattr(self, name)!r}")
-        if self.n_envs % self.n_minibatches:
-            bad("n_minibatches", f"must divide n_envs = {self.n_envs}, got {self.n_minibatches}")
-        if self.advantage not in ("eq25", "eq25_lambda", "gae"):
-            bad("advantage", f"must be 'eq25', 'eq25_lambda' or 'gae', got {self.advantage!r}")
-        if self.random_emitter and not self.random_worlds:
-            bad("random_emitter", "needs random_worlds=True")
-        if not isinstance(self.env, EnvConfig):
-            bad("env", f"must be an EnvConfig, got {type(self.env).__name__}")
-
-    @property
-    def n_chunks(self) -> int:
-        return -(-self.n_updates // self.chunk_updates)
-
-    @property
-    def env_steps_per_update(self) -> int:
-        return self.n_envs * self.env.t_max
-
-
-PRESETS: Dict[str, TrainConfig] = {
-    # Small and fast: finishes in well under 90 s on 2 cores, compile included.
-    "smoke": TrainConfig(env=EnvConfig(t_max=30), n_envs=64, n_updates=60, n_epochs=2, n_minibatches=2,
-                         hidden=32, message_dim=4, chunk_updates=15, eval_episodes=256),
-    # Seconds of compute, for tests of the CLI's checkpointing and resume.
-    "test": TrainConfig(env=EnvConfig(t_max=8), n_envs=16, n_updates=6, n_epochs=1, n_minibatches=2,
-                        hidden=16, message_dim=2, chunk_updates=2, eval_episodes=32),
-    # The paper's scenario: 3 stations, t_max 100, the default world. ~11 minutes on 2 cores.
-    # Interchangeable vice stations (no station ids): which of the ring's three gaps a vice
-    # station should take depends on where the others are, which only the central station
-    # sees, so that is what a message can carry. A 2000 m move lets a station hop across the
-    # forbidden disc to another gap in one step (receivers are off while moving) instead of
-    # crawling through the low-SNR clusters between gaps.
-    "paper": TrainConfig(env=EnvConfig(n_stations=3, t_max=100, distances=(100.0, 300.0, 800.0, 2000.0)),
-                         n_envs=128, n_updates=300, n_epochs=2, n_minibatches=2, hidden=64, message_dim=8,
-                         chunk_updates=25, eval_episodes=256, vice_ids=False),
-}
-# The paper's scenario on a distribution of maps: a random emitter position and random low-SNR
-# regions per episode, evaluated on held-out maps. Vice stations learn where the emitter is only
-# from their own signals or the central station's message.
-PRESETS["paper_random"] = dataclasses.replace(PRESETS["paper"], random_worlds=True, random_emitter=True)
-
-# Traced hyperparameters of each preset (others: HParams()). The paper presets keep more
-# entropy: with ent_coef 0.01 the stations commit early to two sharing one gap.
-PRESET_HPARAMS: Dict[str, HParams] = {
-    "paper": HParams(ent_coef=0.03),
-    "paper_random": HParams(ent_coef=0.03),
-}
-
-
-def preset_hparams(name: str) -> HParams:
-    """The HParams a preset trains with (``PRESET_HPARAMS``, default ``HParams()``)."""
-    return PRESET_HPARAMS.get(name, HParams())
 
 
 # ---------------------------------------------------------------------------------------
@@ -220,8 +81,9 @@ class RunnerState:
     update: Array  # [] int32, updates done
 
 
-class Learner(NamedTuple):
-    """Static pieces assembled from a config (no arrays). ``mesh``: split episodes over these
+class Components(NamedTuple):
+    """The static pieces a config assembles (no arrays, nothing learned): the config, the
+    environment, the network modules and the device mesh. ``mesh``: split episodes over these
     devices (:mod:`dpdjax.sharding`); None runs on the default device."""
 
     config: TrainConfig
@@ -230,13 +92,14 @@ class Learner(NamedTuple):
     mesh: Mesh | None = None
 
 
-def make_learner(config: TrainConfig, mesh: Mesh | None = None) -> Learner:
+def make_components(config: TrainConfig, mesh: Mesh | None = None) -> Components:
+    """Assemble the environment and networks of ``config`` (checks that ``mesh`` divides the batches)."""
     check_divisible(config.n_envs, mesh, "n_envs")
     check_divisible(config.n_envs // config.n_minibatches, mesh, "n_minibatches")
     check_divisible(config.eval_episodes, mesh, "eval_episodes")
     env = LocationEnv(config.env)
     nets = make_networks(n_actions=config.env.n_actions, hidden=config.hidden, message_dim=config.message_dim)
-    return Learner(config=config, env=env, nets=nets, mesh=mesh)
+    return Components(config=config, env=env, nets=nets, mesh=mesh)
 
 
 def make_optimizer(hp: HParams) -> optax.GradientTransformation:
@@ -254,10 +117,10 @@ def station_ids(config: TrainConfig) -> Array:
     return eye if config.vice_ids else eye * (jnp.arange(L) == c)[:, None]
 
 
-def agent_inputs(learner: Learner, obs: Observation, message: Array) -> Array:
+def agent_inputs(parts: Components, obs: Observation, message: Array) -> Array:
     """Per-station network input [N, L, D]: own features, station id, message (vice stations),
     the central station's full view (central station only)."""
-    cfg = learner.config
+    cfg = parts.config
     L, c = cfg.env.n_stations, cfg.env.central
     n = obs.agents.shape[0]
     is_central = (jnp.arange(L) == c)[None, :, None]
@@ -277,32 +140,32 @@ def init_carry(config: TrainConfig, n: int) -> Carry:
     return Carry(actor=jnp.zeros((n, L, H)), critic=jnp.zeros((n, L, H)), encoder=jnp.zeros((n, H)))
 
 
-def init_params(learner: Learner, key: Array):
-    cfg = learner.config
+def init_params(parts: Components, key: Array):
+    cfg = parts.config
     L = cfg.env.n_stations
     k1, k2, k3, k4 = jax.random.split(key, 4)
     carry = init_carry(cfg, 1)
     x = jnp.zeros((1, L, input_size(cfg)))
     first = jnp.ones((1, L), bool)
     return {
-        "actor": learner.nets.actor.init(k1, carry.actor, x, first),
-        "critic": learner.nets.critic.init(k2, carry.critic, x, first),
-        "encoder": learner.nets.encoder.init(k3, carry.encoder, jnp.zeros((1, cfg.env.central_obs_size)),
+        "actor": parts.nets.actor.init(k1, carry.actor, x, first),
+        "critic": parts.nets.critic.init(k2, carry.critic, x, first),
+        "encoder": parts.nets.encoder.init(k3, carry.encoder, jnp.zeros((1, cfg.env.central_obs_size)),
                                              jnp.ones((1,), bool)),
-        "decoder": learner.nets.decoder.init(k4, jnp.zeros((1, cfg.message_dim + cfg.env.agent_obs_size + L))),
+        "decoder": parts.nets.decoder.init(k4, jnp.zeros((1, cfg.message_dim + cfg.env.agent_obs_size + L))),
     }
 
 
-def network_step(learner: Learner, params, carry: Carry, obs: Observation, first: Array, eps: Array,
+def network_step(parts: Components, params, carry: Carry, obs: Observation, first: Array, eps: Array,
                  *, with_critic: bool = True):
     """One time step of every network.  Returns (carry', logits [N,L,A], q [N,L,A] | None,
     encoder_out [N, 2d], message [N, d])."""
-    nets = learner.nets
+    nets = parts.nets
     h_enc, enc_out = nets.encoder.apply(params["encoder"], carry.encoder, obs.central, first)
     message = sample_message(enc_out, eps)
-    x = agent_inputs(learner, obs, message)
+    x = agent_inputs(parts, obs, message)
     # The actor reads the message but does not train the encoder (eq. 23 trains it with L).
-    x_actor = agent_inputs(learner, obs, jax.lax.stop_gradient(message))
+    x_actor = agent_inputs(parts, obs, jax.lax.stop_gradient(message))
     first_l = jnp.broadcast_to(first[:, None], x.shape[:2])
     h_act, logits = nets.actor.apply(params["actor"], carry.actor, x_actor, first_l)
     if with_critic:
@@ -312,16 +175,16 @@ def network_step(learner: Learner, params, carry: Carry, obs: Observation, first
     return Carry(actor=h_act, critic=h_crit, encoder=h_enc), logits, q, enc_out, message
 
 
-def forward_sequence(learner: Learner, params, traj: Trajectory):
+def forward_sequence(parts: Components, params, traj: Trajectory):
     """Re-run every network over a trajectory (same code as the rollout): time-major outputs."""
     n = traj.first.shape[1]
 
     def body(carry, inp):
         obs, first, eps = inp
-        carry, logits, q, enc_out, message = network_step(learner, params, carry, obs, first, eps)
+        carry, logits, q, enc_out, message = network_step(parts, params, carry, obs, first, eps)
         return carry, (logits, q, enc_out, message)
 
-    _, out = jax.lax.scan(body, init_carry(learner.config, n), (traj.obs, traj.first, traj.eps))
+    _, out = jax.lax.scan(body, init_carry(parts.config, n), (traj.obs, traj.first, traj.eps))
     return out
 
 
@@ -333,9 +196,9 @@ def broadcast_world(world: World, n: int) -> EnvParams:
     return EnvParams(world=jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), world))
 
 
-def sample_env_params(learner: Learner, key: Array, n: int) -> EnvParams:
+def sample_env_params(parts: Components, key: Array, n: int) -> EnvParams:
     """Per-environment worlds: the default map, or random maps (``random_worlds``)."""
-    cfg = learner.config
+    cfg = parts.config
     if cfg.random_worlds:
         draw = lambda k: World.random(k, n_regions=cfg.n_regions, random_emitter=cfg.random_emitter)
         return EnvParams(world=jax.vmap(draw)(jax.random.split(key, n)))
@@ -345,7 +208,7 @@ def sample_env_params(learner: Learner, key: Array, n: int) -> EnvParams:
 SAMPLE, GREEDY, RANDOM = 0, 1, 2  # rollout modes
 
 
-def rollout(learner: Learner, params, key: Array, *, n_envs: int, mode=SAMPLE,
+def rollout(parts: Components, params, key: Array, *, n_envs: int, mode=SAMPLE,
             env_params: EnvParams | None = None) -> Trajectory:
     """Run ``n_envs`` fresh episodes of ``t_max`` steps.
 
@@ -353,21 +216,21 @@ def rollout(learner: Learner, params, key: Array, *, n_envs: int, mode=SAMPLE,
     (evaluation: argmax actions, message = its mean) or RANDOM (uniform random actions: the
     random baseline, on the same starts and noise as GREEDY for the same key).
     """
-    cfg = learner.config
-    env = learner.env
+    cfg = parts.config
+    env = parts.env
     T, L, d = cfg.env.t_max, cfg.env.n_stations, cfg.message_dim
     k_world, k_reset, k_steps = jax.random.split(key, 3)
     if env_params is None:
-        env_params = sample_env_params(learner, k_world, n_envs)
-    env_params = shard_episodes(env_params, learner.mesh)
-    obs, state = jax.vmap(env.reset)(shard_episodes(jax.random.split(k_reset, n_envs), learner.mesh), env_params)
+        env_params = sample_env_params(parts, k_world, n_envs)
+    env_params = shard_episodes(env_params, parts.mesh)
+    obs, state = jax.vmap(env.reset)(shard_episodes(jax.random.split(k_reset, n_envs), parts.mesh), env_params)
     mode = jnp.asarray(mode)
 
     def body(c, k):
-        carry, obs, state, first = shard_episodes(c, learner.mesh)
+        carry, obs, state, first = shard_episodes(c, parts.mesh)
         k_eps, k_act, k_env = jax.random.split(k, 3)
         eps = jnp.where(mode == SAMPLE, jax.random.normal(k_eps, (n_envs, d)), 0.0)
-        carry, logits, _, _, _ = network_step(learner, params, carry, obs, first, eps, with_critic=False)
+        carry, logits, _, _, _ = network_step(parts, params, carry, obs, first, eps, with_critic=False)
         sampled = jax.random.categorical(k_act, logits)
         uniform = jax.random.randint(k_act, (n_envs, L), 0, cfg.env.n_actions)
         actions = jnp.select([mode == SAMPLE, mode == GREEDY], [sampled, jnp.argmax(logits, -1)], uniform)
@@ -382,14 +245,14 @@ def rollout(learner: Learner, params, key: Array, *, n_envs: int, mode=SAMPLE,
 
     init = (init_carry(cfg, n_envs), obs, state, jnp.ones((n_envs,), bool))
     _, traj = jax.lax.scan(body, init, jax.random.split(k_steps, T))
-    return shard_episodes(traj, learner.mesh, axis=1)
+    return shard_episodes(traj, parts.mesh, axis=1)
 
 
 # ---------------------------------------------------------------------------------------
 # LOSS AND UPDATE
 # ---------------------------------------------------------------------------------------
-def shaped_rewards(learner: Learner, traj: Trajectory, hp: HParams) -> Array:
-    """The rewards the learner optimises.  [T, N].
+def learning_rewards(parts: Components, traj: Trajectory, hp: HParams) -> Array:
+    """The rewards the learner optimises: the environment's, or potential-shaped.  [T, N].
 
     Without shaping, the environment's r_t = -log10 B_{t+1}. With shaping, the potential-based
     term gamma Phi(s_{t+1}) - Phi(s_t) (Ng, Harada and Russell 1999) with
@@ -400,11 +263,11 @@ def shaped_rewards(learner: Learner, traj: Trajectory, hp: HParams) -> Array:
     rewards a good final geometry, so the ranking of policies by the environment's return is
     kept up to a bonus on the final bound (the quantity the summary reports).
     """
-    if not learner.config.shaping:
+    if not parts.config.shaping:
         return traj.rewards
     c = 1.0 / (1.0 - hp.gamma)
-    return (jnp.log10(jnp.minimum(traj.prev_bounds, learner.env.config.bound_cap))
-            - jnp.log10(jnp.minimum(traj.bounds, learner.env.config.bound_cap))) * c
+    return (jnp.log10(jnp.minimum(traj.prev_bounds, parts.env.config.bound_cap))
+            - jnp.log10(jnp.minimum(traj.bounds, parts.env.config.bound_cap))) * c
 
 
 class Targets(NamedTuple):
@@ -412,16 +275,16 @@ class Targets(NamedTuple):
     advantages: Array  # [T, N, L] eq. 25, normalised
 
 
-def compute_targets(learner: Learner, params, traj: Trajectory, hp: HParams) -> Targets:
-    logits, q, _, _ = forward_sequence(learner, params, traj)
+def compute_targets(parts: Components, params, traj: Trajectory, hp: HParams) -> Targets:
+    logits, q, _, _ = forward_sequence(parts, params, traj)
     pi = jax.nn.softmax(logits)
     v_agents = jnp.sum(pi * q, -1)  # [T, N, L]
     v_tot = vdn_mix(v_agents)  # E_pi Q_tot
     next_v = jnp.concatenate([v_tot[1:], jnp.zeros_like(v_tot[:1])], 0)
-    returns = lambda_returns(shaped_rewards(learner, traj, hp), traj.dones, next_v, gamma=hp.gamma, lam=hp.td_lambda)
-    if learner.config.advantage == "eq25":
+    returns = lambda_returns(learning_rewards(parts, traj, hp), traj.dones, next_v, gamma=hp.gamma, lam=hp.td_lambda)
+    if parts.config.advantage == "eq25":
         adv = counterfactual_advantage(q, pi, traj.actions)
-    elif learner.config.advantage == "eq25_lambda":
+    elif parts.config.advantage == "eq25_lambda":
         q_tot = vdn_mix(jnp.take_along_axis(q, traj.actions[..., None], -1)[..., 0])
         adv = counterfactual_advantage(q, pi, traj.actions) + (returns - q_tot)[..., None]
     else:
@@ -430,11 +293,11 @@ def compute_targets(learner: Learner, params, traj: Trajectory, hp: HParams) -> 
     return Targets(returns=jax.lax.stop_gradient(returns), advantages=jax.lax.stop_gradient(adv))
 
 
-def loss_fn(params, learner: Learner, traj: Trajectory, targets: Targets, hp: HParams):
+def loss_fn(params, parts: Components, traj: Trajectory, targets: Targets, hp: HParams):
     """The total loss and its parts on a (minibatch of a) trajectory."""
-    cfg = learner.config
+    cfg = parts.config
     L, c = cfg.env.n_stations, cfg.env.central
-    logits, q, enc_out, message = forward_sequence(learner, params, traj)
+    logits, q, enc_out, message = forward_sequence(parts, params, traj)
     q_taken = jnp.take_along_axis(q, traj.actions[..., None], -1)[..., 0]
     l_td = td_loss(vdn_mix(q_taken), targets.returns)
     l_pi, (entropy, approx_kl) = policy_loss(logits, traj.actions, traj.log_probs, targets.advantages,
@@ -443,7 +306,7 @@ def loss_fn(params, learner: Learner, traj: Trajectory, targets: Targets, hp: HP
     vice = jnp.arange(L) != c
     dec_in = jnp.concatenate([jnp.broadcast_to(message[:, :, None, :], message.shape[:2] + (L, cfg.message_dim)),
                               traj.obs.agents, jnp.broadcast_to(station_ids(cfg), message.shape[:2] + (L, L))], -1)
-    dec_logits = learner.nets.decoder.apply(params["decoder"], dec_in)
+    dec_logits = parts.nets.decoder.apply(params["decoder"], dec_in)
     log_q = jnp.take_along_axis(jax.nn.log_softmax(dec_logits), traj.actions[..., None], -1)[..., 0]
     neg_log_q = -jnp.sum(log_q * vice) / (jnp.sum(vice) * log_q.shape[0] * log_q.shape[1])
     kl = jnp.mean(jnp.sum(kl_dims, -1))
@@ -455,29 +318,39 @@ def loss_fn(params, learner: Learner, traj: Trajectory, targets: Targets, hp: HP
                        ib_kl=kl, ib_neg_log_q=neg_log_q, kl_dims=jnp.mean(kl_dims, (0, 1)))
 
 
-def update_step(learner: Learner, runner: RunnerState, hp: HParams) -> Tuple[RunnerState, Dict[str, Array]]:
-    """One update: rollout, targets, then n_epochs x n_minibatches gradient steps."""
-    cfg = learner.config
+def gradient_step(parts: Components, params, opt_state, traj: Trajectory, targets: Targets, hp: HParams,
+                  idx: Array):
+    """One Adam step on the minibatch of episodes ``idx`` [B] of a rollout.
+
+    Returns (params', opt_state', loss parts): the parts of :func:`loss_fn` as a dict.
+    """
+    take = lambda x: jnp.take(x, idx, axis=1)
+    mtraj, mtargets = shard_episodes((jax.tree.map(take, traj), jax.tree.map(take, targets)), parts.mesh, axis=1)
+    (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, parts, mtraj, mtargets, hp)
+    updates, opt_state = make_optimizer(hp).update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, aux
+
+
+def update_step(parts: Components, runner: RunnerState, hp: HParams) -> Tuple[RunnerState, Dict[str, Array]]:
+    """One update: rollout, targets, then n_epochs x n_minibatches :func:`gradient_step` s.
+
+    Returns (runner', metrics): scalars per update (losses, training-rollout return and bounds,
+    message size).
+    """
+    cfg = parts.config
     key, k_roll, k_perm = jax.random.split(runner.key, 3)
-    traj = rollout(learner, runner.params, k_roll, n_envs=cfg.n_envs, mode=SAMPLE)
-    targets = compute_targets(learner, runner.params, traj, hp)
-    opt = make_optimizer(hp)
+    traj = rollout(parts, runner.params, k_roll, n_envs=cfg.n_envs, mode=SAMPLE)
+    targets = compute_targets(parts, runner.params, traj, hp)
     mb = cfg.n_envs // cfg.n_minibatches
 
     def epoch(carry, k):
-        params, opt_state = carry
         perm = jax.random.permutation(k, cfg.n_envs).reshape(cfg.n_minibatches, mb)
 
         def minibatch(carry, idx):
-            params, opt_state = carry
-            take = lambda x: jnp.take(x, idx, axis=1)
-            mtraj, mtargets = shard_episodes((jax.tree.map(take, traj), jax.tree.map(take, targets)),
-                                             learner.mesh, axis=1)
-            (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, learner, mtraj, mtargets, hp)
-            updates, opt_state = opt.update(grads, opt_state, params)
-            return (optax.apply_updates(params, updates), opt_state), aux
+            params, opt_state, aux = gradient_step(parts, *carry, traj, targets, hp, idx)
+            return (params, opt_state), aux
 
-        return jax.lax.scan(minibatch, (params, opt_state), perm)
+        return jax.lax.scan(minibatch, carry, perm)
 
     (params, opt_state), aux = jax.lax.scan(epoch, (runner.params, runner.opt_state),
                                             jax.random.split(k_perm, cfg.n_epochs))
@@ -495,23 +368,25 @@ def update_step(learner: Learner, runner: RunnerState, hp: HParams) -> Tuple[Run
     return new, metrics
 
 
-def init_runner(learner: Learner, key: Array, hp: HParams) -> RunnerState:
+def init_runner(parts: Components, key: Array, hp: HParams) -> RunnerState:
+    """Fresh parameters and optimiser state; the runner's key chain starts from ``key``."""
     k_params, k_run = jax.random.split(key)
-    params = init_params(learner, k_params)
+    params = init_params(parts, k_params)
     return RunnerState(params=params, opt_state=make_optimizer(hp).init(params), key=k_run,
                        update=jnp.zeros((), jnp.int32))
 
 
+def run_updates(parts: Components, runner: RunnerState, hp: HParams, n_updates: int):
+    """``n_updates`` updates as one ``lax.scan``: (runner', metrics with a leading [n_updates] axis).
+    The one loop that :func:`make_train` and :func:`make_chunk` share."""
+    return jax.lax.scan(lambda r, _: update_step(parts, r, hp), runner, None, length=n_updates)
+
+
 def make_chunk(config: TrainConfig, n_updates: int, mesh: Mesh | None = None):
-    """A jitted ``chunk(runner, hp) -> (runner, metrics [n_updates])``: a scan over updates
+    """A jitted ``chunk(runner, hp) -> (runner, metrics [n_updates])``: :func:`run_updates`
     (episodes split over ``mesh`` if given)."""
-    learner = make_learner(config, mesh)
-
-    @jax.jit
-    def chunk(runner: RunnerState, hp: HParams):
-        return jax.lax.scan(lambda r, _: update_step(learner, r, hp), runner, None, length=n_updates)
-
-    return chunk
+    parts = make_components(config, mesh)
+    return jax.jit(lambda runner, hp: run_updates(parts, runner, hp, n_updates))
 
 
 def make_train(config: TrainConfig, mesh: Mesh | None = None):
@@ -519,62 +394,13 @@ def make_train(config: TrainConfig, mesh: Mesh | None = None):
     (episodes split over ``mesh`` if given).
 
     Jittable and vmappable over keys and hparams:
-      >>> train = jax.jit(make_train(PRESETS["smoke"]))
+      >>> train = jax.jit(make_train(PRESETS["smoke"].config))
       >>> runner, metrics = train(jax.random.PRNGKey(0), HParams())
-      >>> seeds = jax.jit(jax.vmap(make_train(PRESETS["smoke"]), in_axes=(0, None)))
+      >>> seeds = jax.jit(jax.vmap(make_train(PRESETS["smoke"].config), in_axes=(0, None)))
     """
-    learner = make_learner(config, mesh)
+    parts = make_components(config, mesh)
 
     def train(key: Array, hparams: HParams = HParams()):
-        runner = init_runner(learner, key, hparams)
-        return jax.lax.scan(lambda r, _: update_step(learner, r, hparams), runner, None, length=config.n_updates)
+        return run_updates(parts, init_runner(parts, key, hparams), hparams, config.n_updates)
 
     return train
-
-
-# ---------------------------------------------------------------------------------------
-# EVALUATION
-# ---------------------------------------------------------------------------------------
-def eval_env_params(config: TrainConfig) -> EnvParams:
-    """The evaluation worlds: the default world, or (``random_worlds``) held-out random maps
-    drawn from ``PRNGKey(eval_seed + 1)`` (training maps come from the runner's key chain)."""
-    if config.random_worlds:
-        draw = lambda k: World.random(k, n_regions=config.n_regions, random_emitter=config.random_emitter)
-        keys = jax.random.split(jax.random.PRNGKey(config.eval_seed + 1), config.eval_episodes)
-        return EnvParams(world=jax.vmap(draw)(keys))
-    return broadcast_world(World.default(), config.eval_episodes)
-
-
-def evaluate(config: TrainConfig, params, env_params: EnvParams | None = None,
-             key: Array | None = None, mesh: Mesh | None = None) -> Tuple[Trajectory, Trajectory]:
-    """Roll out the trained policy (greedy) and the uniform random policy on the fixed
-    evaluation starts (key ``eval_seed``, default world, the same starts and noise for both).
-
-    One compiled rollout, mapped over the two modes. The starts' bounds are
-    ``traj.prev_bounds[0]``. Returns (greedy trajectory, random trajectory).
-
-    Args:
-      env_params: the worlds to evaluate on, one per episode (a leading axis of size
-        ``config.eval_episodes`` on every leaf, e.g. held-out ``World.random`` maps);
-        default: the default world.
-      key: the starts' and noise key; default ``PRNGKey(config.eval_seed)``.
-      mesh: split the episodes over these devices.
-    """
-    return _evaluate(config, mesh, params, env_params, key)  # one positional signature: one compile
-
-
-@functools.partial(jax.jit, static_argnums=(0, 1))
-def _evaluate(config: TrainConfig, mesh: Mesh | None, params, env_params, key):
-    learner = make_learner(config, mesh)
-    env_params = eval_env_params(config) if env_params is None else env_params
-    key = jax.random.PRNGKey(config.eval_seed) if key is None else key
-    run = lambda mode: rollout(learner, params, key, n_envs=config.eval_episodes, mode=mode,
-                               env_params=env_params)
-    both = jax.lax.map(run, jnp.array([GREEDY, RANDOM]))
-    return jax.tree.map(lambda x: x[0], both), jax.tree.map(lambda x: x[1], both)
-
-
-if __name__ == "__main__":
-    from dpdjax.cli import train_main
-    import sys
-    sys.exit(train_main())

@@ -1,10 +1,10 @@
-"""Agents: VDN/QMIX mixing, eq. 25, TD(lambda), the IB KL, GRU resets."""
+"""Agents: VDN mixing, eq. 25, TD(lambda), the IB KL, GRU resets."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dpdjax.agents import (QMixer, RecurrentHead, counterfactual_advantage, gaussian_kl, lambda_returns,
+from dpdjax.agents import (RecurrentHead, counterfactual_advantage, gaussian_kl, lambda_returns,
                            message_size, policy_loss, vdn_mix)
 
 
@@ -13,15 +13,6 @@ def test_vdn_is_the_sum_and_ignores_agent_order():
     np.testing.assert_allclose(vdn_mix(q), q.sum(-1), rtol=1e-6)
     perm = jnp.array([3, 0, 4, 1, 2])
     np.testing.assert_allclose(vdn_mix(q[:, perm]), vdn_mix(q), rtol=1e-6)
-
-
-def test_qmix_is_monotone_in_each_agent():
-    mixer = QMixer(embed=8)
-    q, s = jnp.ones((4, 3)), jax.random.normal(jax.random.PRNGKey(1), (4, 6))
-    params = mixer.init(jax.random.PRNGKey(2), q, s)
-    grads = jax.vmap(jax.grad(lambda qi, si: mixer.apply(params, qi[None], si[None])[0]))(
-        jax.random.normal(jax.random.PRNGKey(3), (4, 3)), s)
-    assert np.all(np.asarray(grads) >= 0)
 
 
 def test_eq25_advantage_hand_checked():

@@ -33,11 +33,13 @@ def bound_of(world: World, stations: Array) -> Array:
     return b.reshape(stations.shape[:-2])
 
 
-def feasible_uniform(key: Array, world: World, shape) -> Array:
-    """Uniform random feasible positions (inside the map, outside the disc).  shape + [2] m.
+def feasible_positions(key: Array, world: World, shape) -> Array:
+    """Random feasible positions (inside the map, outside the forbidden disc).  shape + [2] m.
 
-    Rejection-free: draws in the map and pushes disc points out radially (slightly denser
-    near the disc, irrelevant for random starts).
+    Draws uniformly in the map and pushes points inside the disc radially onto its edge
+    (rejection-free), so the distribution is *not* uniform over the feasible set: the disc's
+    edge carries the disc's share of the mass (pi R^2 / extent^2, 3% on the default map).
+    Used for random starts and random placements.
     """
     h = world.half_extent
     pts = jax.random.uniform(key, tuple(shape) + (2,), minval=-h, maxval=h)

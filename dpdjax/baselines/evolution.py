@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 from evosax.algorithms import PSO, SimpleGA
 
-from dpdjax.baselines.common import GeometryResult, bound_of, feasible_uniform
+from dpdjax.baselines.common import GeometryResult, bound_of, feasible_positions
 from dpdjax.physics import World
 
 Array = jax.Array
@@ -31,7 +31,7 @@ def _evolve(algo_cls, world: World, key: Array, n_stations: int, population: int
         return jnp.log(bound_of(world, st)), st
 
     k_init, k_pop, k_loop = jax.random.split(key, 3)
-    pop0 = feasible_uniform(k_pop, world, (population, n_stations)) / scale
+    pop0 = feasible_positions(k_pop, world, (population, n_stations)) / scale
     fit0, _ = fitness(pop0)
     state = algo.init(k_init, pop0, fit0, params)
 

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from dpdjax.baselines.common import GeometryResult, feasible_uniform
+from dpdjax.baselines.common import GeometryResult, feasible_positions
 from dpdjax.crlb import error_bound, waveform_constants
 from dpdjax.physics import SPEED_OF_LIGHT, World, element_offsets, wavenumber
 
@@ -74,7 +74,7 @@ def optimize_geometry(world: World, key: Array, *, n_stations: int, n_starts: in
       best-so-far bound per step.
     """
     scale = 1000.0  # optimise in km: unit-scale parameters for Adam
-    starts = feasible_uniform(key, world, (n_starts, n_stations)) / scale
+    starts = feasible_positions(key, world, (n_starts, n_stations)) / scale
     opt = optax.adam(optax.cosine_decay_schedule(learning_rate, steps, alpha=1e-3))
 
     def loss(x):

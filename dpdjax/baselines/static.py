@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from dpdjax.baselines.common import GeometryResult, bound_of, feasible_uniform
+from dpdjax.baselines.common import GeometryResult, bound_of, feasible_positions
 from dpdjax.physics import World
 
 Array = jax.Array
@@ -27,6 +27,6 @@ def circle_geometry(world: World, *, n_stations: int, radius: float | None = Non
 
 def random_geometry(world: World, key: Array, *, n_stations: int, n_samples: int = 1) -> GeometryResult:
     """Uniform random feasible placements: the mean bound over ``n_samples`` and the first one."""
-    st = feasible_uniform(key, world, (n_samples, n_stations))
+    st = feasible_positions(key, world, (n_samples, n_stations))
     b = bound_of(world, st)
     return GeometryResult(stations=st[0], bound=jnp.mean(b), history=b)

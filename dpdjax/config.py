@@ -1,0 +1,226 @@
+"""Training configuration: the static :class:`TrainConfig`, the traced :class:`HParams`, and the
+one registry of named presets (:data:`PRESETS`), each carrying both.
+
+A preset is what ``python -m dpdjax.train --preset NAME`` trains; experiments and benchmarks
+name presets from this registry too. ``config_to_dict`` / ``config_from_dict`` give the JSON
+form stored in a run directory's ``config.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Dict
+
+from flax import struct
+
+from dpdjax.env import EnvConfig
+
+
+@struct.dataclass
+class HParams:
+    """Traced hyperparameters: sweep or vmap them without recompiling.
+
+    Attributes:
+      lr: Adam learning rate.
+      gamma: discount (eq. 16).
+      td_lambda: lambda of the TD(lambda) targets.
+      ent_coef: entropy bonus weight.
+      clip_eps: policy ratio clip.
+      vf_coef: weight of L_TD + lambda L_IB against the actor loss.
+      ib_lambda: lambda of eq. 23.
+      ib_beta: beta of eq. 22 (compression weight).
+      prior_std: s, the std of the message prior N(0, s^2).
+      max_grad_norm: global gradient-norm clip.
+    """
+
+    lr: float = 1e-3
+    gamma: float = 0.95
+    td_lambda: float = 0.8
+    ent_coef: float = 0.01
+    clip_eps: float = 0.2
+    vf_coef: float = 0.5
+    ib_lambda: float = 0.1
+    ib_beta: float = 0.01
+    prior_std: float = 1.0
+    max_grad_norm: float = 1.0
+
+
+ADVANTAGES = ("eq25", "eq25_lambda", "gae")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Static training structure (shapes, loop lengths). Hashable.
+
+    Attributes:
+      env: the environment's static config (stations, t_max, actions).
+      n_envs: parallel episodes per update (>= 1).
+      n_updates: updates in total.
+      n_epochs, n_minibatches: gradient passes over each rollout (minibatches split envs).
+      hidden: GRU / MLP width.
+      message_dim: d, the message size (real numbers) before the bottleneck.
+      comm: send the central station's message (False: the paper's naive agents).
+      chunk_updates: updates per jitted chunk (one checkpoint per chunk).
+      eval_episodes: evaluation starts for the summary (fixed key ``eval_seed``).
+      eval_seed: key of the evaluation starts and noise.
+      random_worlds: draw a random map per environment each update (``World.random``);
+        evaluation then runs on held-out random maps (:func:`dpdjax.evaluation.heldout_worlds`).
+      random_emitter: with ``random_worlds``, the emitter is uniform in the central half of
+        each map (only the central station's DPD estimate reveals it).
+      n_regions: low-SNR bumps per random map.
+      advantage: "eq25", the paper's A_i = Q_i(a_i) - E_pi Q_i; "eq25_lambda" (default), eq. 25
+        plus the TD(lambda) correction (return - Q_tot); or "gae", the TD(lambda) return minus
+        E_pi Q_tot, shared by all stations.
+      shaping: learn from the potential-shaped reward (see :func:`dpdjax.train.learning_rewards`).
+      vice_ids: give every station a one-hot station id (the shared networks can then learn a
+        fixed role per vice station). False: vice stations are interchangeable (identical
+        input but for their own observations and the message; only the central station is
+        marked), so one vice policy serves any number of vice stations, and vice stations can
+        tell their roles apart only from their own observations or the central station's message.
+    """
+
+    env: EnvConfig = EnvConfig()
+    n_envs: int = 256
+    n_updates: int = 200
+    n_epochs: int = 2
+    n_minibatches: int = 4
+    hidden: int = 64
+    message_dim: int = 8
+    comm: bool = True
+    chunk_updates: int = 20
+    eval_episodes: int = 256
+    eval_seed: int = 12345
+    random_worlds: bool = False
+    random_emitter: bool = False
+    n_regions: int = 8
+    advantage: str = "eq25_lambda"
+    shaping: bool = True
+    vice_ids: bool = True
+
+    def __post_init__(self):
+        def bad(field, msg):
+            raise ValueError(f"{field}: {msg}")
+        for name in ("n_envs", "n_updates", "n_epochs", "n_minibatches", "hidden", "message_dim",
+                     "chunk_updates", "eval_episodes", "n_regions"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
+                bad(name, f"must be an integer >= 1, got {v!r}")
+        if not (isinstance(self.eval_seed, int) and 0 <= self.eval_seed < 2 ** 32):
+            bad("eval_seed", f"must be an integer in [0, 2^32), got {self.eval_seed!r}")
+        for name in ("comm", "random_worlds", "random_emitter", "shaping", "vice_ids"):
+            if not isinstance(getattr(self, name), bool):
+                bad(name, f"must be True or False, got {getattr(self, name)!r}")
+        if self.n_envs % self.n_minibatches:
+            bad("n_minibatches", f"must divide n_envs = {self.n_envs}, got {self.n_minibatches}")
+        if self.advantage not in ADVANTAGES:
+            bad("advantage", f"must be one of {ADVANTAGES}, got {self.advantage!r}")
+        if self.random_emitter and not self.random_worlds:
+            bad("random_emitter", "needs random_worlds=True")
+        if not isinstance(self.env, EnvConfig):
+            bad("env", f"must be an EnvConfig, got {type(self.env).__name__}")
+
+    @property
+    def env_steps_per_update(self) -> int:
+        return self.n_envs * self.env.t_max
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    """A named training setup: what to train and with which traced hyperparameters.
+
+    Attributes:
+      name: the registry key (``--preset NAME``).
+      config: the static :class:`TrainConfig`.
+      hparams: the :class:`HParams` it trains with.
+      description: one line for ``--help`` and the README.
+    """
+
+    name: str
+    config: TrainConfig
+    hparams: HParams = HParams()
+    description: str = ""
+
+
+def _paper_config() -> TrainConfig:
+    # The paper's scenario: 3 stations, t_max 100, the default world. Interchangeable vice
+    # stations (no station ids): which of the ring's three gaps a vice station should take
+    # depends on where the others are, which only the central station sees, so that is what a
+    # message can carry. A 2000 m move lets a station hop across the forbidden disc to another
+    # gap in one step (receivers are off while moving) instead of crawling through the
+    # low-SNR clusters between gaps.
+    return TrainConfig(env=EnvConfig(n_stations=3, t_max=100, distances=(100.0, 300.0, 800.0, 2000.0)),
+                       n_envs=128, n_updates=300, n_epochs=2, n_minibatches=2, hidden=64, message_dim=8,
+                       chunk_updates=25, eval_episodes=256, vice_ids=False)
+
+
+# The paper presets keep more entropy: with ent_coef 0.01 the stations commit early to two
+# sharing one gap of the ring.
+_PAPER_HPARAMS = HParams(ent_coef=0.03)
+
+PRESETS: Dict[str, Preset] = {p.name: p for p in (
+    Preset("smoke", TrainConfig(env=EnvConfig(t_max=30), n_envs=64, n_updates=60, n_epochs=2, n_minibatches=2,
+                                hidden=32, message_dim=4, chunk_updates=15, eval_episodes=256),
+           description="a minute on 2 cores, compile included"),
+    Preset("test", TrainConfig(env=EnvConfig(t_max=8), n_envs=16, n_updates=6, n_epochs=1, n_minibatches=2,
+                               hidden=16, message_dim=2, chunk_updates=2, eval_episodes=32),
+           description="seconds: for tests of checkpointing and resume"),
+    Preset("quick", TrainConfig(env=EnvConfig(t_max=12), n_envs=16, n_updates=10, n_epochs=1, n_minibatches=1,
+                                hidden=16, message_dim=2, chunk_updates=10, eval_episodes=16),
+           description="the experiments' quick preset: a tiny configuration for tests"),
+    Preset("paper", _paper_config(), _PAPER_HPARAMS,
+           description="the paper's scenario, ~11 minutes on 2 cores"),
+    # The paper's scenario on a distribution of maps: a random emitter position and random
+    # low-SNR regions per episode, evaluated on held-out maps. Vice stations learn where the
+    # emitter is only from their own signals or the central station's message.
+    Preset("paper_random", dataclasses.replace(_paper_config(), random_worlds=True, random_emitter=True),
+           _PAPER_HPARAMS, description="the paper's scenario on random maps with a random emitter"),
+)}
+
+
+def get_preset(name: str) -> Preset:
+    """The preset called ``name``; a ValueError naming the field ``preset`` otherwise."""
+    if name not in PRESETS:
+        raise ValueError(f"preset: must be one of {sorted(PRESETS)}, got {name!r}")
+    return PRESETS[name]
+
+
+# ---------------------------------------------------------------------------------------
+# JSON FORMS
+# ---------------------------------------------------------------------------------------
+def config_to_dict(config: TrainConfig) -> dict:
+    """A TrainConfig as JSON-ready nested dicts (tuples become lists)."""
+    def plain(x):
+        if isinstance(x, dict):
+            return {k: plain(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [plain(v) for v in x]
+        return x
+    return plain(dataclasses.asdict(config))
+
+
+def config_from_dict(d: dict) -> TrainConfig:
+    """Rebuild a TrainConfig from :func:`config_to_dict`'s form (unknown fields are an error
+    naming them)."""
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    env_names = {f.name for f in dataclasses.fields(EnvConfig)}
+    extra = sorted(set(d) - names) + sorted(f"env.{k}" for k in set(d.get("env", {})) - env_names)
+    if extra:
+        raise ValueError(f"config: unknown fields {extra}")
+    env = dict(d.get("env", {}))
+    if "distances" in env:
+        env["distances"] = tuple(env["distances"])
+    return TrainConfig(**dict(d, env=EnvConfig(**env)))
+
+
+def hparams_to_dict(hp: HParams) -> dict:
+    """HParams as JSON: field name -> float."""
+    return {f.name: float(getattr(hp, f.name)) for f in dataclasses.fields(hp)}
+
+
+def hparams_from_dict(d: dict) -> HParams:
+    """HParams from :func:`hparams_to_dict`'s form (missing fields take their defaults)."""
+    names = {f.name for f in dataclasses.fields(HParams)}
+    extra = sorted(set(d) - names)
+    if extra:
+        raise ValueError(f"hparams: unknown fields {extra}")
+    return HParams(**{k: float(v) for k, v in d.items()})

@@ -1,0 +1,179 @@
+"""One training run in a directory: jitted chunks of updates with an orbax checkpoint after each,
+resume, a progress bar, clean stops on SIGINT/SIGTERM, and the final evaluation and summary.
+
+:func:`train_run` is what ``python -m dpdjax.train`` calls; experiments call it too. The files
+it writes are described in :mod:`dpdjax.runio`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import time
+from typing import Callable, Optional
+
+import jax
+import numpy as np
+
+from dpdjax.config import HParams, TrainConfig
+from dpdjax.errors import Interrupted, UsageError
+from dpdjax.evaluation import evaluate, summarize
+from dpdjax.plotting import plot_learning_curve
+from dpdjax.runio import (CHECKPOINTS, CONFIG_FILE, METRICS_FILE, SUMMARY_FILE, atomic_write_json, checkpoint_manager,
+                          params_digest, read_metrics, read_run_config, restore_latest, run_config, save_checkpoint,
+                          write_metrics)
+from dpdjax.sharding import episode_mesh, replicate, to_host
+from dpdjax.signals import Guard
+from dpdjax.train import init_runner, make_chunk, make_components
+
+
+@dataclasses.dataclass
+class Stopped(Exception):
+    """A run ended by a signal after ``update`` updates; ``checkpoint`` is the newest one on
+    disk (None if none was written yet)."""
+
+    signum: int
+    update: int
+    checkpoint: Optional[str]
+
+
+def _check_directory(out: str, cfg_json: dict, resume: bool) -> None:
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise UsageError(f"--out: {out} exists and is not a directory")
+    cfg_path = os.path.join(out, CONFIG_FILE)
+    ckpt_dir = os.path.join(out, CHECKPOINTS)
+    if resume:
+        if not os.path.exists(cfg_path):
+            raise UsageError(f"--resume: {cfg_path} not found (nothing to resume)")
+        saved = read_run_config(out)
+        if saved != cfg_json:
+            diff = sorted(k for k in set(saved) | set(cfg_json) if saved.get(k) != cfg_json.get(k))
+            raise UsageError(f"--resume: {out} was written with another config (differs in {diff}); "
+                             "use a new --out or the same flags")
+    elif os.path.exists(ckpt_dir) and os.listdir(ckpt_dir):
+        raise UsageError(f"--out: {out} already holds a run; pass --resume or choose a new directory")
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"--out: cannot create {out}: {e.strerror}") from None
+
+
+def train_run(out: str, config: TrainConfig, hparams: HParams, *, preset: str, seed: int, resume: bool = False,
+              progress: bool = True, n_devices: Optional[int] = None, guard: Optional[Guard] = None,
+              on_chunk: Optional[Callable[[dict], None]] = None) -> dict:
+    """Train ``config`` with ``hparams`` from ``PRNGKey(seed)`` into the directory ``out`` and
+    return the summary (also written to ``out/summary.json``).
+
+    Args:
+      out: the run directory (created). Without ``resume`` it must hold no checkpoint.
+      config, hparams: what to train (recorded in config.json with ``preset`` and ``seed``;
+        ``resume`` refuses a directory written with anything else).
+      preset: the preset's name, recorded (and shown on the progress bar).
+      resume: continue from the newest readable checkpoint.
+      progress: show a progress bar (tqdm), moved once per chunk.
+      n_devices: split episodes over this many devices (default: all visible).
+      guard: a :class:`~dpdjax.signals.Guard` of the caller's :func:`~dpdjax.signals.interruptible`
+        block: checkpoint writes are then never cut, and a signal raises :class:`Stopped`
+        naming the last checkpoint.
+      on_chunk: called with each chunk's metrics row (after its checkpoint is written).
+    """
+    n_dev = jax.device_count() if n_devices is None else n_devices
+    if not 1 <= n_dev <= jax.device_count():
+        raise UsageError(f"--devices: must be in [1, {jax.device_count()}], got {n_dev}")
+    cfg_json = run_config(config, hparams, preset=preset, seed=seed)
+    _check_directory(out, cfg_json, resume)
+    atomic_write_json(os.path.join(out, CONFIG_FILE), cfg_json)
+
+    mesh = episode_mesh(n_dev) if n_dev > 1 else None
+    primary = jax.process_index() == 0
+    parts = make_components(config, mesh)
+    runner = replicate(init_runner(parts, jax.random.PRNGKey(seed), hparams), mesh)
+    manager = checkpoint_manager(os.path.join(out, CHECKPOINTS))
+    rows = []
+    if resume:
+        step, runner = restore_latest(manager, runner)
+        rows = read_metrics(os.path.join(out, METRICS_FILE), step)
+
+    try:
+        return _train_and_evaluate(out, config, hparams, preset=preset, seed=seed, runner=runner, rows=rows,
+                                   manager=manager, mesh=mesh, n_dev=n_dev, primary=primary, progress=progress,
+                                   guard=guard, on_chunk=on_chunk, cfg_json=cfg_json)
+    except Interrupted as e:
+        manager.reload()
+        latest = manager.latest_step()
+        raise Stopped(signum=e.signum, update=int(latest or 0),
+                      checkpoint=None if latest is None else os.path.join(out, CHECKPOINTS, str(latest))) from None
+
+
+def _train_and_evaluate(out, config, hparams, *, preset, seed, runner, rows, manager, mesh, n_dev, primary, progress,
+                        guard, on_chunk, cfg_json) -> dict:
+    metrics_path = os.path.join(out, METRICS_FILE)
+    start_update = int(runner.update)
+    chunk = make_chunk(config, config.chunk_updates, mesh)
+    last = config.n_updates % config.chunk_updates
+    last_chunk = make_chunk(config, last, mesh) if last else chunk
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=config.n_updates, initial=start_update, unit="upd", dynamic_ncols=True,
+                   desc=f"{preset}{'' if config.comm else ' (naive)'}")
+    critical = guard.critical if guard is not None else contextlib.nullcontext
+    t_start = time.perf_counter()
+    wall_prev = sum(r["wall_s"] for r in rows)
+    try:
+        while int(runner.update) < config.n_updates:
+            remaining = config.n_updates - int(runner.update)
+            fn = chunk if remaining >= config.chunk_updates else last_chunk
+            t0 = time.perf_counter()
+            new_runner, metrics = fn(runner, hparams)
+            metrics = to_host(metrics)
+            wall = time.perf_counter() - t0
+            with critical():  # the chunk is kept whole (checkpoint + its metrics row) or not at all
+                runner = new_runner
+                n_done = int(runner.update)
+                n_chunk = len(metrics["final_bound"])
+                row = dict(update_end=n_done, updates=n_chunk, wall_s=wall,
+                           env_steps=n_done * config.env_steps_per_update,
+                           env_steps_per_s=n_chunk * config.env_steps_per_update / wall,
+                           **{k: np.asarray(v).tolist() for k, v in metrics.items()})
+                rows.append(row)
+                if primary:
+                    write_metrics(metrics_path, rows)
+                save_checkpoint(manager, n_done, runner)
+            if bar is not None:
+                bar.update(n_chunk)
+                bar.set_postfix({"env-steps/s": f"{row['env_steps_per_s']:,.0f}",
+                                 "bound": f"{np.mean(metrics['final_bound']):.2f} m",
+                                 "return": f"{np.mean(metrics['episode_return']):.1f}"})
+            if on_chunk is not None:
+                on_chunk(row)
+    finally:
+        if bar is not None:
+            bar.close()
+    train_wall = wall_prev + time.perf_counter() - t_start
+
+    # EVALUATION on fixed starts: trained (greedy), random policy, initial geometry.
+    t0 = time.perf_counter()
+    greedy, rand = to_host(evaluate(config, runner.params, mesh=mesh))
+    summary = dict(
+        summarize(greedy, rand),
+        params_digest=params_digest(to_host(runner.params)),
+        wall_time_s=train_wall,
+        eval_wall_s=time.perf_counter() - t0,
+        env_steps=int(runner.update) * config.env_steps_per_update,
+        updates=int(runner.update),
+        device=str(jax.devices()[0]),
+        n_devices=n_dev,
+        config=cfg_json,
+    )
+    if not primary:  # multi-host: process 0 writes the files
+        return summary
+    with critical():
+        np.savez_compressed(os.path.join(out, "eval_trajectories.npz"), stations=np.asarray(greedy.stations[:, :16]),
+                            bounds=np.asarray(greedy.bounds), random_bounds=np.asarray(rand.bounds))
+        plot_learning_curve(os.path.join(out, "learning_curve.png"), rows,
+                            f"{preset} preset, seed {seed}, {'with messages' if config.comm else 'naive'}")
+        atomic_write_json(os.path.join(out, SUMMARY_FILE), summary)  # last: its presence marks a finished run
+    return summary
+
