@@ -1,6 +1,6 @@
 """Cramér–Rao bound on the emitter position: eq. 15 (corrected), Slepian–Bangs, closed form.
 
-Three independent routes to the same 2x2 bound (DESIGN.md section 3):
+Three independent routes to the same 2x2 bound (docs/design.md section 4):
 
 * :func:`crlb` — the corrected eq. 15 with explicit matrices (rows ordered (j, l, m)):
 

@@ -1,6 +1,6 @@
 """Signal model of a multi-station passive location system, and the world it lives in.
 
-Notation follows DESIGN.md section 1 and the paper's eqs. 1-11 (one emitter). For stations
+Notation follows docs/design.md sections 1-2 and the paper's eqs. 1-11 (one emitter). For stations
 l = 1..L with array centroid p_l and ULA axis angle psi_l, frequency bins j and time sections k:
 
     z_l(j,k) = b_l a_l(p) exp(-i w_j tau_l(p)) s(j,k) + n_l(j,k)          in C^M
@@ -143,7 +143,7 @@ def station_response(station: Array, array_angle: Array, point: Array, freqs: Ar
 # ---------------------------------------------------------------------------------------
 @struct.dataclass
 class Scenario:
-    """One geometry and everything the signal model needs (DESIGN.md section 1).
+    """One geometry and everything the signal model needs (docs/design.md section 2).
 
     Attributes:
       stations: [L, 2] m, array centroids p_l.
@@ -314,7 +314,7 @@ _DEFAULT_REGIONS = _polar_regions(_DEFAULT_REGIONS_POLAR)
 
 @struct.dataclass
 class World:
-    """The paper's map (section 4.1; DESIGN.md section 4).  A pytree: vmappable over worlds.
+    """The paper's map (section 4.1; docs/design.md section 6).  A pytree: vmappable over worlds.
 
     A square map [-extent/2, extent/2]^2 m, an isotropic emitter, a forbidden disc around it,
     free-space path loss |b| ~ lambda_c / (4 pi d), and spatially white noise whose level in
