@@ -17,6 +17,8 @@ import sys
 import typing
 from typing import Dict, Iterator, Optional, Tuple
 
+import tyro
+
 from dpdjax.errors import Interrupted, UsageError
 from dpdjax.signals import exit_status, signal_name
 
@@ -30,7 +32,6 @@ def parse(cls, argv=None):
     On a bad flag or value, prints ``error: <what is wrong>`` on one line to stderr and raises
     SystemExit(2); ``--help`` prints the help and raises SystemExit(0).
     """
-    import tyro
     buf = io.StringIO()
     try:
         with contextlib.redirect_stderr(buf), contextlib.redirect_stdout(buf):

@@ -4,19 +4,20 @@ from __future__ import annotations
 
 from typing import Dict, Optional
 
+import jax.numpy as jnp
 import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle
 
 
 def new_figure(**kwargs):
     """A matplotlib Figure that draws off-screen, whatever pyplot's backend (inline in Jupyter,
     a window, or none): for writing files without touching the user's pyplot state."""
-    from matplotlib.figure import Figure
     return Figure(**kwargs)
 
 
 def noise_field_grid(world, n: int = 201):
     """Noise rise (dB) of ``world`` on an n x n grid: (xs [n] m, ys [n] m, field [n, n] dB)."""
-    import jax.numpy as jnp
     h = world.half_extent
     xs = np.linspace(-h, h, n)
     gx, gy = np.meshgrid(xs, xs, indexing="xy")
@@ -30,7 +31,6 @@ def plot_map(ax, world, *, geometries: Optional[Dict[str, np.ndarray]] = None,
 
     geometries: name -> [L, 2] m; trajectories: name -> [T, L, 2] m.
     """
-    from matplotlib.patches import Circle
     xs, ys, field = noise_field_grid(world)
     km = 1e-3
     im = ax.imshow(field, origin="lower", extent=[xs[0] * km, xs[-1] * km, ys[0] * km, ys[-1] * km],

@@ -15,6 +15,7 @@ from typing import Callable, Optional
 
 import jax
 import numpy as np
+from tqdm import tqdm
 
 from dpdjax.config import HParams, TrainConfig
 from dpdjax.errors import Interrupted, UsageError
@@ -115,7 +116,6 @@ def _train_and_evaluate(out, config, hparams, *, preset, seed, runner, rows, man
     last_chunk = make_chunk(config, last, mesh) if last else chunk
     bar = None
     if progress:
-        from tqdm import tqdm
         bar = tqdm(total=config.n_updates, initial=start_update, unit="upd", dynamic_ncols=True,
                    desc=f"{preset}{'' if config.comm else ' (naive)'}")
     critical = guard.critical if guard is not None else contextlib.nullcontext

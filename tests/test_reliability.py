@@ -1,7 +1,9 @@
-"""Crash safety of the training CLI: SIGKILL and resume, corrupt checkpoints, config mismatch."""
+"""Crash safety of the training CLI: SIGKILL / SIGINT / SIGTERM and resume, corrupt checkpoints,
+config mismatch."""
 
 import json
 import os
+import shlex
 import shutil
 import signal
 import subprocess
@@ -52,6 +54,46 @@ def test_sigkill_then_resume_matches_an_uninterrupted_run(reference, tmp_path):
     assert _digest(out) == _digest(reference)
     rows = [json.loads(l) for l in open(os.path.join(out, "metrics.jsonl"))]
     assert [r["update_end"] for r in rows] == [2, 4, 6]
+
+
+@pytest.fixture(scope="module")
+def reference_30(tmp_path_factory):
+    """An uninterrupted run long enough (15 chunks) to be signalled between checkpoints."""
+    out = str(tmp_path_factory.mktemp("ref30") / "run")
+    p = _run(["--out", out, "--seed", "5", "--updates", "30"])
+    assert p.returncode == 0, p.stderr[-2000:]
+    return out
+
+
+@pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_signal_stops_cleanly_and_the_printed_command_resumes(reference_30, tmp_path, sig, status):
+    """A real SIGINT / SIGTERM after the first checkpoint: no traceback, one line naming the
+    update, the latest checkpoint and the resume command, exit 128 + signum; running that
+    command reproduces the uninterrupted run's parameters."""
+    out = str(tmp_path / "signalled")
+    proc = subprocess.Popen(CMD + ["--out", out, "--seed", "5", "--updates", "30"], env=ENV,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and not _steps(out):
+        time.sleep(0.02)
+    proc.send_signal(sig)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == status, (proc.returncode, stderr[-2000:])
+    assert "Traceback" not in stderr
+    (line,) = [l for l in stderr.splitlines() if l.strip()]
+    assert line.startswith(f"stopped by {signal.Signals(sig).name} after update ")
+    update = int(line.split("after update ")[1].split(":")[0])
+    assert update == max(_steps(out)) and f"checkpoints/{update}" in line
+    assert not os.path.exists(os.path.join(out, "summary.json"))
+    rows = [json.loads(l) for l in open(os.path.join(out, "metrics.jsonl"))]
+    assert rows[-1]["update_end"] == update  # the checkpoint and its metrics row, never half of a chunk
+    command = line.split("resume with: ")[1]
+    words = shlex.split(command)
+    assert words[1:3] == ["-m", "dpdjax.train"] and "--resume" in words
+    p = subprocess.run([sys.executable] + words[1:] + ["--no-progress"], env=ENV, capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert _digest(out) == _digest(reference_30)
 
 
 def test_corrupt_latest_checkpoint_falls_back_to_the_previous(reference, tmp_path):
@@ -118,10 +160,12 @@ def test_bad_flags_give_one_line_errors(argv, expect, capsys):
 def test_hparams_are_recorded_and_guard_resume(reference, tmp_path):
     """config.json records the HParams a run trained with, load_run returns them, and resuming
     with other HParams (cli.run(..., hparams=...)) is refused."""
-    from dpdjax.cli import Args, UsageError, load_run, run
-    from dpdjax.train import HParams, preset_hparams
+    from dpdjax.cli import Args, run
+    from dpdjax.config import PRESETS, HParams
+    from dpdjax.errors import UsageError
+    from dpdjax.runio import load_run
     _, runner, meta = load_run(reference)
-    assert meta["hparams"] == preset_hparams("test") and int(runner.update) == 6
+    assert meta["hparams"] == PRESETS["test"].hparams and int(runner.update) == 6
     out = str(tmp_path / "hp")
     shutil.copytree(reference, out)
     with pytest.raises(UsageError, match="hparams"):

@@ -14,14 +14,14 @@ import numpy as np
 import pytest
 
 from dpdjax.sharding import check_divisible, episode_mesh, mesh_size, shard_episodes
-from dpdjax.train import PRESETS, make_learner
+from dpdjax.config import PRESETS
+from dpdjax.train import make_components
 
 SCRIPT = textwrap.dedent("""
     import json, sys
     import jax, numpy as np
     from dpdjax.sharding import episode_mesh
-    sys.path.insert(0, sys.argv[2])
-    from test_sharding import tiny_run
+    from test_sharding import tiny_run  # tests/ is on PYTHONPATH
 
     n = int(sys.argv[1])
     assert jax.device_count() == n, jax.device_count()
@@ -35,11 +35,13 @@ def tiny_run(mesh, with_eval=True):
 
     from dpdjax.env import EnvConfig
     from dpdjax.sharding import replicate
-    from dpdjax.train import HParams, TrainConfig, evaluate, init_runner, make_chunk
+    from dpdjax.config import HParams, TrainConfig
+    from dpdjax.evaluation import evaluate
+    from dpdjax.train import init_runner, make_chunk
 
     cfg = TrainConfig(env=EnvConfig(t_max=4), n_envs=16, n_updates=2, n_epochs=1, n_minibatches=2,
                       hidden=8, message_dim=2, chunk_updates=2, eval_episodes=16)
-    runner = replicate(init_runner(make_learner(cfg, mesh), jax.random.PRNGKey(3), HParams()), mesh)
+    runner = replicate(init_runner(make_components(cfg, mesh), jax.random.PRNGKey(3), HParams()), mesh)
     runner, metrics = make_chunk(cfg, 2, mesh)(runner, HParams())
     out = dict(metrics={k: np.asarray(v).tolist() for k, v in metrics.items()},
                params=[float(np.abs(np.asarray(x)).sum()) for x in jax.tree.leaves(runner.params)],
@@ -59,8 +61,10 @@ def test_sharded_runs_match_single_device():
     procs = {}
     counts = [int(n) for n in os.environ.get("DPDJAX_TEST_DEVICES", "4").split(",")]
     for n in counts:
-        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}", JAX_PLATFORMS="cpu")
-        procs[n] = subprocess.Popen([sys.executable, "-c", SCRIPT, str(n), os.path.dirname(__file__)], env=env,
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}", JAX_PLATFORMS="cpu",
+                   PYTHONPATH=os.pathsep.join([os.path.dirname(os.path.abspath(__file__)),
+                                               os.environ.get("PYTHONPATH", "")]))
+        procs[n] = subprocess.Popen([sys.executable, "-c", SCRIPT, str(n)], env=env,
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     one = tiny_run(None)
     assert one["shards"] == 1 and one["eval_shards"] == 1
@@ -93,4 +97,4 @@ def test_indivisible_episodes_name_the_field():
     with pytest.raises(ValueError, match="n_envs: 16 episodes do not split evenly over 3 devices"):
         check_divisible(16, FakeMesh(), "n_envs")
     with pytest.raises(ValueError, match="n_envs"):
-        make_learner(PRESETS["test"], FakeMesh())
+        make_components(PRESETS["test"].config, FakeMesh())

@@ -8,29 +8,30 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dpdjax.cli import params_digest, train_main
+from dpdjax.cli import train_main
+from dpdjax.config import PRESETS, HParams, TrainConfig, config_from_dict, config_to_dict, hparams_from_dict
 from dpdjax.env import EnvConfig
-from dpdjax.train import (HParams, SAMPLE, TrainConfig, forward_sequence, init_runner, make_chunk,
-                          make_learner, make_train, rollout)
+from dpdjax.runio import params_digest, read_run_config
+from dpdjax.train import SAMPLE, forward_sequence, init_runner, make_chunk, make_components, make_train, rollout
 
 TINY = TrainConfig(env=EnvConfig(t_max=5), n_envs=8, n_updates=2, n_epochs=1, n_minibatches=2, hidden=8,
                    message_dim=2, chunk_updates=1, eval_episodes=8)
 
 
 def test_loss_recomputes_the_rollout_log_probs_exactly():
-    learner = make_learner(TINY)
-    runner = init_runner(learner, jax.random.PRNGKey(0), HParams())
-    traj = jax.jit(lambda p, k: rollout(learner, p, k, n_envs=8, mode=SAMPLE))(runner.params, jax.random.PRNGKey(1))
-    logits, q, enc, msg = jax.jit(lambda p, t: forward_sequence(learner, p, t))(runner.params, traj)
+    parts = make_components(TINY)
+    runner = init_runner(parts, jax.random.PRNGKey(0), HParams())
+    traj = jax.jit(lambda p, k: rollout(parts, p, k, n_envs=8, mode=SAMPLE))(runner.params, jax.random.PRNGKey(1))
+    logits, q, enc, msg = jax.jit(lambda p, t: forward_sequence(parts, p, t))(runner.params, traj)
     logp = jnp.take_along_axis(jax.nn.log_softmax(logits), traj.actions[..., None], -1)[..., 0]
     np.testing.assert_allclose(logp, traj.log_probs, atol=1e-5)
     assert np.asarray(traj.first)[0].all() and not np.asarray(traj.first)[1:].any()
 
 
 def test_second_call_of_the_jitted_update_does_not_recompile():
-    learner = make_learner(TINY)
+    parts = make_components(TINY)
     hp = HParams()
-    runner = init_runner(learner, jax.random.PRNGKey(0), hp)
+    runner = init_runner(parts, jax.random.PRNGKey(0), hp)
     chunk = make_chunk(TINY, 1)
     runner, _ = chunk(runner, hp)
     n = chunk._cache_size()
@@ -61,14 +62,14 @@ def test_naive_variant_sends_no_message():
     """The message slice of the agents' input: zero for naive agents; with messages, the vice
     stations read it and the central station (which sends it) does not."""
     from dpdjax.train import agent_inputs, broadcast_world
-    env = make_learner(TINY).env
+    env = make_components(TINY).env
     obs, _ = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), 8),
                                           broadcast_world(env.default_params().world, 8))
     start = TINY.env.agent_obs_size + TINY.env.n_stations
     msg = {}
     for comm in (False, True):
-        learner = make_learner(dataclasses.replace(TINY, comm=comm))
-        x = agent_inputs(learner, obs, jnp.ones((8, TINY.message_dim)))
+        parts = make_components(dataclasses.replace(TINY, comm=comm))
+        x = agent_inputs(parts, obs, jnp.ones((8, TINY.message_dim)))
         msg[comm] = np.asarray(x[..., start:start + TINY.message_dim])  # [N, L, d]
     assert np.all(msg[False] == 0)
     c = TINY.env.central
@@ -88,10 +89,7 @@ def test_smoke_preset_learns(tmp_path):
     assert len(rows) >= 4  # several chunks
     assert (out / "learning_curve.png").stat().st_size > 10_000
     assert len(list((out / "checkpoints").iterdir())) >= 1
-    # experiments/gap_sharing.py reads the run back and re-evaluates the same episodes
-    import sys
-    from pathlib import Path
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    # experiments.gap_sharing reads the run back and re-evaluates the same episodes
     from experiments import gap_sharing
     (row,) = gap_sharing.main(["--out", str(tmp_path / "gaps"), str(out)])["rows"]
     np.testing.assert_allclose(row["final_bound_m"], s["final_bound_m"], rtol=1e-6)
@@ -100,7 +98,7 @@ def test_smoke_preset_learns(tmp_path):
 
 
 def test_min_separation_known_answer():
-    from dpdjax.cli import min_separation
+    from dpdjax.evaluation import min_separation
     st = np.array([[[0.0, 0.0], [3.0, 4.0], [10.0, 0.0]], [[0.0, 0.0], [0.0, 100.0], [100.0, 0.0]]])
     np.testing.assert_allclose(min_separation(st), [5.0, 100.0])
 
@@ -118,27 +116,31 @@ def test_vice_stations_are_interchangeable_without_ids(vice_ids):
     from dpdjax.env import Observation
     from dpdjax.train import init_carry, network_step
     cfg = dataclasses.replace(TINY, vice_ids=vice_ids)
-    learner = make_learner(cfg)
-    params = init_runner(learner, jax.random.PRNGKey(0), HParams()).params
+    parts = make_components(cfg)
+    params = init_runner(parts, jax.random.PRNGKey(0), HParams()).params
     L, F = cfg.env.n_stations, cfg.env.agent_obs_size
     agents = jax.random.normal(jax.random.PRNGKey(1), (4, L, F))
     obs = Observation(agents=agents, central=jax.random.normal(jax.random.PRNGKey(2), (4, cfg.env.central_obs_size)))
     swap = jnp.array([0, 2, 1])
     obs_swapped = Observation(agents=agents[:, swap], central=obs.central)
     first, eps = jnp.ones((4,), bool), jnp.zeros((4, cfg.message_dim))
-    _, logits, q, _, _ = network_step(learner, params, init_carry(cfg, 4), obs, first, eps)
-    _, logits_s, q_s, _, _ = network_step(learner, params, init_carry(cfg, 4), obs_swapped, first, eps)
+    _, logits, q, _, _ = network_step(parts, params, init_carry(cfg, 4), obs, first, eps)
+    _, logits_s, q_s, _, _ = network_step(parts, params, init_carry(cfg, 4), obs_swapped, first, eps)
     same = np.allclose(logits_s[:, 1:], logits[:, swap][:, 1:], atol=1e-6) and \
         np.allclose(q_s[:, 1:], q[:, swap][:, 1:], atol=1e-6)
     assert same == (not vice_ids)
 
 
-def test_presets_record_their_hparams():
-    """config.json records each preset's HParams (the paper presets keep more entropy)."""
-    from dpdjax.cli import Args, config_dict
-    from dpdjax.train import PRESETS, preset_hparams
-    assert preset_hparams("paper").ent_coef == 0.03 and preset_hparams("smoke") == HParams()
-    for name in ("paper", "smoke"):
-        rec = config_dict(PRESETS[name], Args(out="x", preset=name))["hparams"]
-        assert rec == {k: float(v) for k, v in preset_hparams(name).__dict__.items()}, name
-    assert PRESETS["paper"].vice_ids is False and PRESETS["paper"].env.n_actions == 33
+def test_every_preset_round_trips_and_records_its_hparams(tmp_path):
+    """Each preset's config survives its JSON form, and a run records the preset's HParams:
+    what --resume compares and load_run returns is what the preset trains with."""
+    for name, preset in PRESETS.items():
+        d = json.loads(json.dumps(config_to_dict(preset.config)))
+        assert config_from_dict(d) == preset.config, name
+    out = tmp_path / "rec"
+    assert train_main(["--preset", "test", "--out", str(out), "--no-progress", "--updates", "2"]) == 0
+    saved = read_run_config(str(out))
+    assert hparams_from_dict(saved["hparams"]) == PRESETS["test"].hparams
+    assert config_from_dict(saved["train"]) == dataclasses.replace(PRESETS["test"].config, n_updates=2)
+    with pytest.raises(ValueError, match="unknown fields"):
+        config_from_dict(dict(config_to_dict(PRESETS["test"].config), bogus=1))

@@ -11,6 +11,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import optax
 from evosax.algorithms import PSO, SimpleGA
 
 from dpdjax.baselines.common import GeometryResult, bound_of, feasible_positions
@@ -52,7 +53,6 @@ def optimize_ga(world: World, key: Array, *, n_stations: int, population: int = 
                 generations: int = 300) -> GeometryResult:
     """Genetic algorithm (evosax SimpleGA: truncation selection, Gaussian mutation with a
     decaying std from 0.5 km, uniform crossover 0.5) minimising log error_bound on ``world``."""
-    import optax
     sched = optax.exponential_decay(0.5, generations, 0.02)
     return _evolve(SimpleGA, world, key, n_stations, population, generations,
                    dict(std_schedule=sched), dict(crossover_rate=0.5))

@@ -1,0 +1,159 @@
+"""The command line and the package's structure: every numeric flag range-checked before any
+work, the dpdjax console commands, and imports that run one way (no circle, top level only)."""
+
+import ast
+import json
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+from dpdjax import cli
+from dpdjax.baselines import command as baselines_command
+from dpdjax.cliutil import numeric_fields
+
+PACKAGE = pathlib.Path(__file__).resolve().parents[1] / "dpdjax"
+
+# command -> (main, its flags dataclass, its declared ranges, the flags every call needs)
+COMMANDS = {
+    "train": (cli.train_main, cli.Args, cli.TRAIN_RANGES, ["--preset", "test"]),
+    "baselines": (baselines_command.main, baselines_command.Args, baselines_command.RANGES, []),
+    "evaluate": (cli.evaluate_main, cli.EvaluateArgs, cli.EVALUATE_RANGES, ["--run", "nowhere"]),
+}
+
+
+def _out_of_range(lo, hi, kind):
+    """Values just outside [lo, hi] (and a huge one past any upper bound)."""
+    values = []
+    if lo is not None:
+        values.append(lo - 1 if kind is int else lo - 0.5)
+    if hi is not None:
+        values.append(hi + 1 if kind is int else hi + 0.5)
+        values.append(10 ** 20)
+    return values
+
+
+def _walk():
+    for name, (main, args_cls, ranges, base) in COMMANDS.items():
+        fields = numeric_fields(args_cls)
+        assert set(fields) <= set(ranges), f"{name}: flags without a declared range: {set(fields) - set(ranges)}"
+        for field, kind in fields.items():
+            for v in _out_of_range(*ranges[field], kind):
+                yield name, main, base, field, v
+
+
+@pytest.mark.parametrize("name, main, base, field, value", list(_walk()),
+                         ids=lambda x: x if isinstance(x, (str, int)) and not callable(x) else "")
+def test_every_numeric_flag_is_range_checked_before_any_work(name, main, base, field, value, tmp_path, capsys):
+    out = tmp_path / "out"
+    flag = "--" + field.replace("_", "-")
+    assert main(base + ["--out", str(out), flag, str(value)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"error: {flag}:") and "\n" not in err and "Traceback" not in err, err
+    assert not out.exists()  # nothing was started
+
+
+def test_every_command_has_numeric_flags_walked():
+    """The walk above covers each command's integer flags (seed included where there is one)."""
+    walked = {(n, f) for n, _, _, f, _ in _walk()}
+    assert ("train", "seed") in walked and ("baselines", "seed") in walked and ("evaluate", "step") in walked
+
+
+def test_a_seed_beyond_32_bits_is_a_one_line_error(tmp_path, capsys):
+    assert cli.train_main(["--preset", "test", "--out", str(tmp_path / "o"), "--seed", "99999999999999999999"]) == 2
+    err = capsys.readouterr().err
+    assert "--seed: must be an integer in [0, 4294967295]" in err and "Traceback" not in err
+
+
+def test_dpdjax_command_dispatch(capsys):
+    assert cli.main([]) == 2
+    assert cli.main(["nope"]) == 2 and "nope" in capsys.readouterr().err
+    assert cli.main(["--help"]) == 0 and "train" in capsys.readouterr().out
+    assert cli.main(["train", "--help"]) == 0 and "--preset" in capsys.readouterr().out
+
+
+def test_evaluate_command_reproduces_the_summary(tmp_path):
+    """`dpdjax evaluate` on a finished run gives the bounds its summary.json reports (same
+    fixed evaluation episodes) and writes the JSON and the figure."""
+    run = tmp_path / "run"
+    assert cli.train_main(["--preset", "test", "--out", str(run), "--no-progress", "--updates", "2"]) == 0
+    summary = json.loads((run / "summary.json").read_text())
+    out = tmp_path / "eval"
+    assert cli.main(["evaluate", "--run", str(run), "--out", str(out)]) == 0
+    result = json.loads((out / "evaluation.json").read_text())
+    for k in ("final_bound_m", "random_bound_m", "initial_bound_m", "final_clumped_fraction"):
+        assert result[k] == pytest.approx(summary[k], rel=1e-6), k
+    assert result["n_episodes"] == summary["eval_episodes"] and result["step"] == 2
+    assert (out / "evaluation.png").stat().st_size > 10_000
+
+
+# ---------------------------------------------------------------------------------------
+# PACKAGE STRUCTURE
+# ---------------------------------------------------------------------------------------
+def _module_name(path: pathlib.Path) -> str:
+    rel = path.relative_to(PACKAGE.parent).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def _imports():
+    """module -> set of dpdjax modules it imports (at any level), and the nested imports found."""
+    graph, nested = {}, []
+    for path in PACKAGE.rglob("*.py"):
+        name = _module_name(path)
+        tree = ast.parse(path.read_text())
+        deps = set()
+        top = set(id(n) for n in tree.body)
+        guarded = set()  # imports under a module-level `if __name__ == "__main__":` guard
+        for n in tree.body:
+            if isinstance(n, ast.If) and "__main__" in ast.unparse(n.test):
+                guarded |= {id(m) for m in ast.walk(n)}
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.Import, ast.ImportFrom)):
+                mods = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""]
+                for m in mods:
+                    if m.startswith("dpdjax"):
+                        if id(node) not in guarded:
+                            deps.add(m)
+                if id(node) not in top and id(node) not in guarded:
+                    nested.append(f"{name}: {ast.unparse(node)}")
+        graph[name] = deps
+    return graph, nested
+
+
+def test_package_imports_run_one_way_at_top_level():
+    graph, nested = _imports()
+    assert not nested, f"imports inside functions: {nested}"
+    known = set(graph)
+
+    def resolve(m):  # `from dpdjax.x import y` depends on dpdjax.x (or its package)
+        while m and m not in known:
+            m = m.rpartition(".")[0]
+        return m
+
+    edges = {a: {resolve(b) for b in bs if resolve(b) and resolve(b) != a} for a, bs in graph.items()}
+    state = {}
+
+    def visit(n, stack):
+        state[n] = 1
+        for m in edges.get(n, ()):
+            if state.get(m) == 1:
+                raise AssertionError(f"import circle: {' -> '.join(stack + [n, m])}")
+            if m not in state:
+                visit(m, stack + [n])
+        state[n] = 2
+
+    for n in edges:
+        if n not in state:
+            visit(n, [])
+
+
+def test_python_m_entry_points_keep_working():
+    """`python -m dpdjax.train` and `python -m dpdjax.baselines` answer --help (same flags as
+    the dpdjax console commands)."""
+    for module, flag in (("dpdjax.train", "--no-comm"), ("dpdjax.baselines", "--stations")):
+        p = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=120)
+        assert p.returncode == 0 and flag in p.stdout, (module, p.stderr[-2000:])
