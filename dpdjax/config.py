@@ -46,6 +46,7 @@ class HParams:
 
 
 ADVANTAGES = ("eq25", "eq25_lambda", "gae")
+SHAPINGS = ("exact", "terminal_bonus", "none")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,7 +72,11 @@ class TrainConfig:
       advantage: "eq25", the paper's A_i = Q_i(a_i) - E_pi Q_i; "eq25_lambda" (default), eq. 25
         plus the TD(lambda) correction (return - Q_tot); or "gae", the TD(lambda) return minus
         E_pi Q_tot, shared by all stations.
-      shaping: learn from the potential-shaped reward (see :func:`dpdjax.train.learning_rewards`).
+      shaping: the rewards the learner optimises (:func:`dpdjax.train.learning_rewards`):
+        "exact" (default), potential-based shaping with Phi(terminal) = 0, which leaves the
+        ranking of policies by the environment's return unchanged; "terminal_bonus", the former
+        variant that keeps gamma Phi(s_T) at the end of an episode (a bonus on the final bound);
+        "none", the environment's reward.
       vice_ids: give every station a one-hot station id (the shared networks can then learn a
         fixed role per vice station). False: vice stations are interchangeable (identical
         input but for their own observations and the message; only the central station is
@@ -94,7 +99,7 @@ class TrainConfig:
     random_emitter: bool = False
     n_regions: int = 8
     advantage: str = "eq25_lambda"
-    shaping: bool = True
+    shaping: str = "exact"
     vice_ids: bool = True
 
     def __post_init__(self):
@@ -107,13 +112,15 @@ class TrainConfig:
                 bad(name, f"must be an integer >= 1, got {v!r}")
         if not (isinstance(self.eval_seed, int) and 0 <= self.eval_seed < 2 ** 32):
             bad("eval_seed", f"must be an integer in [0, 2^32), got {self.eval_seed!r}")
-        for name in ("comm", "random_worlds", "random_emitter", "shaping", "vice_ids"):
+        for name in ("comm", "random_worlds", "random_emitter", "vice_ids"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, f"must be True or False, got {getattr(self, name)!r}")
         if self.n_envs % self.n_minibatches:
             bad("n_minibatches", f"must divide n_envs = {self.n_envs}, got {self.n_minibatches}")
         if self.advantage not in ADVANTAGES:
             bad("advantage", f"must be one of {ADVANTAGES}, got {self.advantage!r}")
+        if self.shaping not in SHAPINGS:
+            bad("shaping", f"must be one of {SHAPINGS}, got {self.shaping!r}")
         if self.random_emitter and not self.random_worlds:
             bad("random_emitter", "needs random_worlds=True")
         if not isinstance(self.env, EnvConfig):
@@ -206,6 +213,9 @@ def config_from_dict(d: dict) -> TrainConfig:
     extra = sorted(set(d) - names) + sorted(f"env.{k}" for k in set(d.get("env", {})) - env_names)
     if extra:
         raise ValueError(f"config: unknown fields {extra}")
+    d = dict(d)
+    if isinstance(d.get("shaping"), bool):  # run directories written before shaping had variants
+        d["shaping"] = "terminal_bonus" if d["shaping"] else "none"
     env = dict(d.get("env", {}))
     if "distances" in env:
         env["distances"] = tuple(env["distances"])

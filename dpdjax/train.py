@@ -254,20 +254,32 @@ def rollout(parts: Components, params, key: Array, *, n_envs: int, mode=SAMPLE,
 def learning_rewards(parts: Components, traj: Trajectory, hp: HParams) -> Array:
     """The rewards the learner optimises: the environment's, or potential-shaped.  [T, N].
 
-    Without shaping, the environment's r_t = -log10 B_{t+1}. With shaping, the potential-based
-    term gamma Phi(s_{t+1}) - Phi(s_t) (Ng, Harada and Russell 1999) with
-    Phi(s) = -log10 B(s) / (1 - gamma) is added, which gives exactly
-    r'_t = (log10 B_t - log10 B_{t+1}) / (1 - gamma): the improvement of the bound, free of its
-    level, so each move is credited at once. Over an episode the shaping terms telescope to
-    gamma^T Phi(s_T) - Phi(s_0): the start is fixed by the environment and the end term
-    rewards a good final geometry, so the ranking of policies by the environment's return is
-    kept up to a bonus on the final bound (the quantity the summary reports).
+    The environment's reward is r_t = -log10 B_{t+1} (B capped at ``bound_cap``). Shaping adds
+    F_t = gamma Phi(s_{t+1}) - Phi(s_t) with Phi(s) = -log10 B(s) / (1 - gamma) (Ng, Harada and
+    Russell 1999), which turns a step's reward into the bound's improvement,
+    r_t + F_t = (log10 B_t - log10 B_{t+1}) / (1 - gamma), so each move is credited at once.
+
+    ``config.shaping``:
+      "exact": Phi of a terminal state is 0 (the TD targets do not bootstrap past ``done``),
+        so on the last step r_T-1 + F = log10 B_{T-1} / (1 - gamma) - log10 B_T. The shaping
+        terms of an episode then sum (discounted) to -Phi(s_0), which no action changes: every
+        policy's shaped return is its environment return minus the same constant, and the
+        ranking of policies is the environment's (docs/design.md section 6).
+      "terminal_bonus": the former variant, which keeps gamma Phi(s_T) on the last step: a
+        bonus gamma^T (-log10 B_T) / (1 - gamma) on the final bound, seen from the start,
+        so the learner optimises another objective.
+      "none": the environment's r_t.
     """
-    if not parts.config.shaping:
+    mode = parts.config.shaping
+    if mode == "none":
         return traj.rewards
     c = 1.0 / (1.0 - hp.gamma)
-    return (jnp.log10(jnp.minimum(traj.prev_bounds, parts.env.config.bound_cap))
-            - jnp.log10(jnp.minimum(traj.bounds, parts.env.config.bound_cap))) * c
+    log_prev = jnp.log10(jnp.minimum(traj.prev_bounds, parts.env.config.bound_cap))
+    log_next = jnp.log10(jnp.minimum(traj.bounds, parts.env.config.bound_cap))
+    shaped = (log_prev - log_next) * c
+    if mode == "exact":  # remove gamma Phi(s_{t+1}) where s_{t+1} is terminal
+        shaped = shaped + traj.dones.astype(shaped.dtype) * hp.gamma * log_next * c
+    return shaped
 
 
 class Targets(NamedTuple):

@@ -144,3 +144,44 @@ def test_every_preset_round_trips_and_records_its_hparams(tmp_path):
     assert config_from_dict(saved["train"]) == dataclasses.replace(PRESETS["test"].config, n_updates=2)
     with pytest.raises(ValueError, match="unknown fields"):
         config_from_dict(dict(config_to_dict(PRESETS["test"].config), bogus=1))
+
+
+def _shaped(shaping, bounds, b0, gamma):
+    """learning_rewards of one episode with bounds B_1..B_T after each step from B_0."""
+    from types import SimpleNamespace
+
+    from dpdjax.train import learning_rewards
+    parts = make_components(dataclasses.replace(TINY, shaping=shaping))
+    b = jnp.asarray(bounds, jnp.float32)[:, None]
+    prev = jnp.concatenate([jnp.full((1, 1), b0, jnp.float32), b[:-1]])
+    T = b.shape[0]
+    traj = SimpleNamespace(rewards=-jnp.log10(b), bounds=b, prev_bounds=prev,
+                           dones=(jnp.arange(T) == T - 1)[:, None])
+    return np.asarray(learning_rewards(parts, traj, HParams(gamma=gamma)))[:, 0]
+
+
+def test_exact_shaping_hand_computed_episode():
+    """B_0 = 10, B_1 = 5, B_2 = 2 m, gamma = 0.5: Phi = -2 log10 B, Phi(terminal) = 0.
+    r'_0 = r_0 + gamma Phi(s_1) - Phi(s_0) = -log10 5 - log10 5 + 2 = 2 - 2 log10 5;
+    r'_1 = r_1 + 0 - Phi(s_1) = -log10 2 + 2 log10 5."""
+    got = _shaped("exact", [5.0, 2.0], 10.0, 0.5)
+    np.testing.assert_allclose(got, [2 - 2 * np.log10(5), -np.log10(2) + 2 * np.log10(5)], rtol=1e-5)
+
+
+@pytest.mark.parametrize("shaping, keeps_ranking", [("exact", True), ("none", True), ("terminal_bonus", False)])
+def test_shaping_ranks_every_pair_of_policies_as_the_environment(shaping, keeps_ranking):
+    """An enumerable example: every deterministic policy of a 3-step episode is a sequence of
+    bounds (4 values per step, 64 policies) from the same start. Exact shaping shifts every
+    discounted return by the same -Phi(s_0), so it ranks every pair alike; the former
+    terminal-bonus variant does not."""
+    import itertools
+    gamma, b0, T = 0.9, 30.0, 3
+    policies = list(itertools.product([1.5, 3.0, 8.0, 20.0], repeat=T))
+    disc = gamma ** np.arange(T)
+    env_ret = np.array([np.sum(disc * -np.log10(p)) for p in policies])
+    learn_ret = np.array([np.sum(disc * _shaped(shaping, p, b0, gamma)) for p in policies])
+    same = np.sign(env_ret[:, None] - env_ret[None]) == np.sign(learn_ret[:, None] - learn_ret[None])
+    close = np.abs(env_ret[:, None] - env_ret[None]) < 1e-5  # ties in float32
+    assert bool(np.all(same | close)) == keeps_ranking
+    if shaping == "exact":
+        np.testing.assert_allclose(learn_ret, env_ret + np.log10(b0) / (1 - gamma), rtol=1e-5)
