@@ -39,9 +39,9 @@ SPEED_OF_LIGHT = 299_792_458.0  # m/s
 # Carrier 300 MHz: lambda_c ~ 1 m. Two elements at lambda/2 (a vehicle-mounted interferometer
 # direction finder). Bearing information in rad^-2 is independent of the carrier for a
 # half-wavelength ULA (kappa^2 D2 = pi^2 sum (m - (M-1)/2)^2), and its position information
-# falls as 1/r^2; with M = 2 it is ~1/12 of the range (TOA) information at 1 km, so the geometry
-# matters: stations bunched at one bearing give ~1.9x the bound of a balanced geometry on the
-# 1 km ring (more further out). M = 4 would make a station's information nearly isotropic at
+# falls as 1/r^2; with M = 2 it is ~1/6 of the range (TOA) information at 1 km for a broadside
+# station, so the geometry matters: three coincident stations give 1.44x the bound of a balanced
+# geometry on the 1 km ring in free space (more further out). M = 4 would make a station's information nearly isotropic at
 # 1 km, and the geometry nearly irrelevant there.
 DEFAULT_CARRIER_HZ = 300e6
 DEFAULT_N_ELEMENTS = 2

@@ -132,3 +132,37 @@ def test_config_validation_names_the_field():
                           (dict(t_max=0), "t_max"), (dict(distances=(100.0, -5.0)), "distances")]:
         with pytest.raises(ValueError, match=f"^{field}"):
             EnvConfig(**kwargs)
+
+
+@pytest.mark.parametrize("preset", sorted(__import__("dpdjax.config", fromlist=["PRESETS"]).PRESETS))
+def test_no_preset_observes_the_truth(preset):
+    """For every training preset, on the worlds it trains on (the default map, or random maps
+    with a random emitter): the observations and the DPD tracker's estimate computed from the
+    same intercepted statistics are identical whatever the true emitter, noise field and gains
+    (another world's), and finite although the knowledge carries NaN placeholders."""
+    from dpdjax.config import PRESETS
+    from dpdjax.train import make_components, sample_env_params
+    cfg = PRESETS[preset].config
+    parts = make_components(cfg)
+    env = parts.env
+    worlds = sample_env_params(parts, jax.random.PRNGKey(2), 2).world
+    world, other = (jax.tree.map(lambda x: x[i], worlds) for i in (0, 1))
+    other = other.replace(emitter=other.emitter + 700.0) if not cfg.random_worlds else other
+    stations = env.sample_starts(jax.random.PRNGKey(3), world)
+
+    def view(truth_world, u, nh, estimate):
+        known = known_scenario(truth_world, stations, nh)  # default placeholders: NaN
+        obs = env.observe(u, known, jnp.array(1), estimate, truth_world)
+        return obs.agents, obs.central, env.track(u, known, estimate, truth_world), known.emitter
+
+    @jax.jit  # one program per preset: sense in the true world, then view it from both worlds
+    def both(world, other):
+        u, known = env.sense(jax.random.PRNGKey(4), world, world.scenario(stations))
+        est = jnp.array([300.0, -200.0])
+        return view(world, u, known.noise_var, est), view(other, u, known.noise_var, est)
+
+    a, b = both(world, other)
+    assert np.all(np.isnan(np.asarray(a[3])))  # the emitter placeholder is NaN by default
+    for x, y in zip(a[:3], b[:3]):
+        assert np.all(np.isfinite(np.asarray(x)))
+        np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
