@@ -22,7 +22,7 @@ if __name__ == "__main__":  # python -m dpdjax.train: run the CLI on the package
     from dpdjax.cli import train_main
     sys.exit(train_main())
 
-from typing import Any, Dict, NamedTuple, Tuple
+from typing import Any, Callable, Dict, NamedTuple, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -388,17 +388,34 @@ def init_runner(parts: Components, key: Array, hp: HParams) -> RunnerState:
                        update=jnp.zeros((), jnp.int32))
 
 
-def run_updates(parts: Components, runner: RunnerState, hp: HParams, n_updates: int):
+REPORTED = ("final_bound", "episode_return")  # the metrics an update reports to the host as it ends
+
+
+def run_updates(parts: Components, runner: RunnerState, hp: HParams, n_updates: int,
+                report: Callable[..., None] | None = None):
     """``n_updates`` updates as one ``lax.scan``: (runner', metrics with a leading [n_updates] axis).
-    The one loop that :func:`make_train` and :func:`make_chunk` share."""
-    return jax.lax.scan(lambda r, _: update_step(parts, r, hp), runner, None, length=n_updates)
+    The one loop that :func:`make_train` and :func:`make_chunk` share.
+
+    ``report``: called on the host as each update ends, ``report(update, final_bound,
+    episode_return)`` (NumPy scalars; ``update`` counts updates done), through
+    ``jax.debug.callback``, so a progress display moves every update without leaving the
+    compiled loop. It changes no result.
+    """
+    def body(r, _):
+        r, metrics = update_step(parts, r, hp)
+        if report is not None:
+            jax.debug.callback(report, r.update, *(metrics[k] for k in REPORTED))
+        return r, metrics
+
+    return jax.lax.scan(body, runner, None, length=n_updates)
 
 
-def make_chunk(config: TrainConfig, n_updates: int, mesh: Mesh | None = None):
+def make_chunk(config: TrainConfig, n_updates: int, mesh: Mesh | None = None,
+               report: Callable[..., None] | None = None):
     """A jitted ``chunk(runner, hp) -> (runner, metrics [n_updates])``: :func:`run_updates`
-    (episodes split over ``mesh`` if given)."""
+    (episodes split over ``mesh`` if given; ``report`` as there)."""
     parts = make_components(config, mesh)
-    return jax.jit(lambda runner, hp: run_updates(parts, runner, hp, n_updates))
+    return jax.jit(lambda runner, hp: run_updates(parts, runner, hp, n_updates, report))
 
 
 def make_train(config: TrainConfig, mesh: Mesh | None = None):

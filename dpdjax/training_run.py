@@ -39,6 +39,37 @@ class Stopped(Exception):
     checkpoint: Optional[str]
 
 
+class Progress:
+    """A tqdm bar that every update moves from inside the compiled chunk (the trainer's
+    ``report`` callback), showing the update's training-rollout bound and return and the
+    env-steps/s since the previous update."""
+
+    def __init__(self, config: TrainConfig, start_update: int, desc: str):
+        self.steps_per_update = config.env_steps_per_update
+        self.bar = tqdm(total=config.n_updates, initial=start_update, unit="upd", dynamic_ncols=True, desc=desc)
+        self.done, self.t = start_update, time.perf_counter()
+
+    def on_update(self, update, final_bound, episode_return) -> None:
+        update = int(update)
+        if update <= self.done:  # callbacks are unordered: keep the bar monotone
+            return
+        now = time.perf_counter()
+        rate = (update - self.done) * self.steps_per_update / max(now - self.t, 1e-9)
+        self.bar.update(update - self.done)
+        self.done, self.t = update, now
+        self.bar.set_postfix({"env-steps/s": f"{rate:,.0f}", "bound": f"{float(final_bound):.2f} m",
+                              "return": f"{float(episode_return):.1f}"}, refresh=False)
+
+    def on_chunk(self, update: int) -> None:
+        """After a chunk's checkpoint: the bar at ``update`` whatever callbacks arrived."""
+        if update > self.done:
+            self.bar.update(update - self.done)
+            self.done = update
+
+    def close(self) -> None:
+        self.bar.close()
+
+
 def _check_directory(out: str, cfg_json: dict, resume: bool) -> None:
     if os.path.exists(out) and not os.path.isdir(out):
         raise UsageError(f"--out: {out} exists and is not a directory")
@@ -72,7 +103,7 @@ def train_run(out: str, config: TrainConfig, hparams: HParams, *, preset: str, s
         ``resume`` refuses a directory written with anything else).
       preset: the preset's name, recorded (and shown on the progress bar).
       resume: continue from the newest readable checkpoint.
-      progress: show a progress bar (tqdm), moved once per chunk.
+      progress: show a progress bar (tqdm), moved by every update (:class:`Progress`).
       n_devices: split episodes over this many devices (default: all visible).
       guard: a :class:`~dpdjax.signals.Guard` of the caller's :func:`~dpdjax.signals.interruptible`
         block: checkpoint writes are then never cut, and a signal raises :class:`Stopped`
@@ -111,13 +142,11 @@ def _train_and_evaluate(out, config, hparams, *, preset, seed, runner, rows, man
                         guard, on_chunk, cfg_json) -> dict:
     metrics_path = os.path.join(out, METRICS_FILE)
     start_update = int(runner.update)
-    chunk = make_chunk(config, config.chunk_updates, mesh)
+    bar = Progress(config, start_update, f"{preset}{'' if config.comm else ' (naive)'}") if progress else None
+    report = bar.on_update if bar is not None else None
+    chunk = make_chunk(config, config.chunk_updates, mesh, report)
     last = config.n_updates % config.chunk_updates
-    last_chunk = make_chunk(config, last, mesh) if last else chunk
-    bar = None
-    if progress:
-        bar = tqdm(total=config.n_updates, initial=start_update, unit="upd", dynamic_ncols=True,
-                   desc=f"{preset}{'' if config.comm else ' (naive)'}")
+    last_chunk = make_chunk(config, last, mesh, report) if last else chunk
     critical = guard.critical if guard is not None else contextlib.nullcontext
     t_start = time.perf_counter()
     wall_prev = sum(r["wall_s"] for r in rows)
@@ -142,10 +171,7 @@ def _train_and_evaluate(out, config, hparams, *, preset, seed, runner, rows, man
                     write_metrics(metrics_path, rows)
                 save_checkpoint(manager, n_done, runner)
             if bar is not None:
-                bar.update(n_chunk)
-                bar.set_postfix({"env-steps/s": f"{row['env_steps_per_s']:,.0f}",
-                                 "bound": f"{np.mean(metrics['final_bound']):.2f} m",
-                                 "return": f"{np.mean(metrics['episode_return']):.1f}"})
+                bar.on_chunk(n_done)
             if on_chunk is not None:
                 on_chunk(row)
     finally:

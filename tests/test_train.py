@@ -185,3 +185,20 @@ def test_shaping_ranks_every_pair_of_policies_as_the_environment(shaping, keeps_
     assert bool(np.all(same | close)) == keeps_ranking
     if shaping == "exact":
         np.testing.assert_allclose(learn_ret, env_ret + np.log10(b0) / (1 - gamma), rtol=1e-5)
+
+
+def test_every_update_reports_to_the_host_without_changing_results():
+    """make_chunk(report=...) calls back once per update with that update's count and metrics
+    (what the progress bar shows), and the run's parameters and metrics are unchanged."""
+    seen = []
+    hp = HParams()
+    runner = init_runner(make_components(TINY), jax.random.PRNGKey(0), hp)
+    plain, m_plain = make_chunk(TINY, 3)(runner, hp)
+    reported, m_rep = make_chunk(TINY, 3, report=lambda u, b, r: seen.append((int(u), float(b), float(r))))(runner, hp)
+    jax.effects_barrier()
+    assert params_digest(plain.params) == params_digest(reported.params)
+    assert sorted(u for u, _, _ in seen) == [1, 2, 3]
+    by_update = {u: (b, r) for u, b, r in seen}
+    for i in range(3):
+        np.testing.assert_allclose(by_update[i + 1], (m_rep["final_bound"][i], m_rep["episode_return"][i]), rtol=1e-6)
+    np.testing.assert_allclose(m_plain["final_bound"], m_rep["final_bound"], rtol=0)
