@@ -47,6 +47,7 @@ class HParams:
 
 ADVANTAGES = ("eq25", "eq25_lambda", "gae")
 SHAPINGS = ("exact", "terminal_bonus", "none")
+DECODER_INPUTS = ("observation", "history")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,6 +83,11 @@ class TrainConfig:
         input but for their own observations and the message; only the central station is
         marked), so one vice policy serves any number of vice stations, and vice stations can
         tell their roles apart only from their own observations or the central station's message.
+      dueling: the critic's head is V + A - mean A (Wang et al. 2016); False: plain Q outputs
+        (the paper's critic).
+      decoder_input: what the IB decoder q(a^v | m_c, .) sees of a vice station: "observation"
+        (its current observation o^v, the default) or "history" (its actor's GRU state, a
+        summary of the history rho^v, as eq. 22 writes it).
     """
 
     env: EnvConfig = EnvConfig()
@@ -101,6 +107,8 @@ class TrainConfig:
     advantage: str = "eq25_lambda"
     shaping: str = "exact"
     vice_ids: bool = True
+    dueling: bool = True
+    decoder_input: str = "observation"
 
     def __post_init__(self):
         def bad(field, msg):
@@ -112,13 +120,15 @@ class TrainConfig:
                 bad(name, f"must be an integer >= 1, got {v!r}")
         if not (isinstance(self.eval_seed, int) and 0 <= self.eval_seed < 2 ** 32):
             bad("eval_seed", f"must be an integer in [0, 2^32), got {self.eval_seed!r}")
-        for name in ("comm", "random_worlds", "random_emitter", "vice_ids"):
+        for name in ("comm", "random_worlds", "random_emitter", "vice_ids", "dueling"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, f"must be True or False, got {getattr(self, name)!r}")
         if self.n_envs % self.n_minibatches:
             bad("n_minibatches", f"must divide n_envs = {self.n_envs}, got {self.n_minibatches}")
         if self.advantage not in ADVANTAGES:
             bad("advantage", f"must be one of {ADVANTAGES}, got {self.advantage!r}")
+        if self.decoder_input not in DECODER_INPUTS:
+            bad("decoder_input", f"must be one of {DECODER_INPUTS}, got {self.decoder_input!r}")
         if self.shaping not in SHAPINGS:
             bad("shaping", f"must be one of {SHAPINGS}, got {self.shaping!r}")
         if self.random_emitter and not self.random_worlds:

@@ -98,7 +98,8 @@ def make_components(config: TrainConfig, mesh: Mesh | None = None) -> Components
     check_divisible(config.n_envs // config.n_minibatches, mesh, "n_minibatches")
     check_divisible(config.eval_episodes, mesh, "eval_episodes")
     env = LocationEnv(config.env)
-    nets = make_networks(n_actions=config.env.n_actions, hidden=config.hidden, message_dim=config.message_dim)
+    nets = make_networks(n_actions=config.env.n_actions, hidden=config.hidden, message_dim=config.message_dim,
+                         dueling=config.dueling)
     return Components(config=config, env=env, nets=nets, mesh=mesh)
 
 
@@ -152,7 +153,7 @@ def init_params(parts: Components, key: Array):
         "critic": parts.nets.critic.init(k2, carry.critic, x, first),
         "encoder": parts.nets.encoder.init(k3, carry.encoder, jnp.zeros((1, cfg.env.central_obs_size)),
                                              jnp.ones((1,), bool)),
-        "decoder": parts.nets.decoder.init(k4, jnp.zeros((1, cfg.message_dim + cfg.env.agent_obs_size + L))),
+        "decoder": parts.nets.decoder.init(k4, jnp.zeros((1, cfg.message_dim + decoder_view_size(cfg) + L))),
     }
 
 
@@ -175,17 +176,26 @@ def network_step(parts: Components, params, carry: Carry, obs: Observation, firs
     return Carry(actor=h_act, critic=h_crit, encoder=h_enc), logits, q, enc_out, message
 
 
-def forward_sequence(parts: Components, params, traj: Trajectory):
-    """Re-run every network over a trajectory (same code as the rollout): time-major outputs."""
+def forward_sequence(parts: Components, params, traj: Trajectory, *, with_hidden: bool = False):
+    """Re-run every network over a trajectory (same code as the rollout): time-major outputs
+    (logits [T,N,L,A], q [T,N,L,A], encoder_out [T,N,2d], message [T,N,d]), and with
+    ``with_hidden`` the actor's recurrent state after each step [T,N,L,H] as a fifth."""
     n = traj.first.shape[1]
 
     def body(carry, inp):
         obs, first, eps = inp
         carry, logits, q, enc_out, message = network_step(parts, params, carry, obs, first, eps)
-        return carry, (logits, q, enc_out, message)
+        out = (logits, q, enc_out, message) + ((carry.actor,) if with_hidden else ())
+        return carry, out
 
     _, out = jax.lax.scan(body, init_carry(parts.config, n), (traj.obs, traj.first, traj.eps))
     return out
+
+
+def decoder_view_size(config: TrainConfig) -> int:
+    """Width of the vice station's part of the decoder's input: its observation o^v, or (with
+    ``decoder_input="history"``) its actor's recurrent state, a summary of rho^v."""
+    return config.hidden if config.decoder_input == "history" else config.env.agent_obs_size
 
 
 # ---------------------------------------------------------------------------------------
@@ -309,15 +319,19 @@ def loss_fn(params, parts: Components, traj: Trajectory, targets: Targets, hp: H
     """The total loss and its parts on a (minibatch of a) trajectory."""
     cfg = parts.config
     L, c = cfg.env.n_stations, cfg.env.central
-    logits, q, enc_out, message = forward_sequence(parts, params, traj)
+    history = cfg.decoder_input == "history"
+    logits, q, enc_out, message, *hidden = forward_sequence(parts, params, traj, with_hidden=history)
     q_taken = jnp.take_along_axis(q, traj.actions[..., None], -1)[..., 0]
     l_td = td_loss(vdn_mix(q_taken), targets.returns)
     l_pi, (entropy, approx_kl) = policy_loss(logits, traj.actions, traj.log_probs, targets.advantages,
                                              clip_eps=hp.clip_eps, ent_coef=hp.ent_coef)
     kl_dims = gaussian_kl(enc_out, hp.prior_std)  # [T, N, d]
     vice = jnp.arange(L) != c
+    # q(a^v | m_c, view of rho^v): the current observation, or the actor's state (held fixed:
+    # the bottleneck trains the encoder and the decoder, not the actor)
+    view = jax.lax.stop_gradient(hidden[0]) if history else traj.obs.agents
     dec_in = jnp.concatenate([jnp.broadcast_to(message[:, :, None, :], message.shape[:2] + (L, cfg.message_dim)),
-                              traj.obs.agents, jnp.broadcast_to(station_ids(cfg), message.shape[:2] + (L, L))], -1)
+                              view, jnp.broadcast_to(station_ids(cfg), message.shape[:2] + (L, L))], -1)
     dec_logits = parts.nets.decoder.apply(params["decoder"], dec_in)
     log_q = jnp.take_along_axis(jax.nn.log_softmax(dec_logits), traj.actions[..., None], -1)[..., 0]
     neg_log_q = -jnp.sum(log_q * vice) / (jnp.sum(vice) * log_q.shape[0] * log_q.shape[1])

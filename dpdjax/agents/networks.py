@@ -45,7 +45,8 @@ class RecurrentHead(nn.Module):
 class ActionDecoder(nn.Module):
     """q(a^v | m_c, rho^v): the variational decoder of the expressiveness term (eq. 22).
 
-    __call__(x [..., D]) -> logits [..., A]; x is the message with the vice station's input.
+    __call__(x [..., D]) -> logits [..., A]; x is the message with a view of the vice station
+    (its observation, or its actor's recurrent state: ``TrainConfig.decoder_input``).
     """
 
     hidden: int
@@ -67,10 +68,11 @@ class AgentNetworks(NamedTuple):
     decoder: ActionDecoder
 
 
-def make_networks(*, n_actions: int, hidden: int, message_dim: int) -> AgentNetworks:
+def make_networks(*, n_actions: int, hidden: int, message_dim: int, dueling: bool = True) -> AgentNetworks:
+    """The four modules; ``dueling``: the critic's head as V + A - mean A (else plain Q outputs)."""
     return AgentNetworks(
         actor=RecurrentHead(hidden=hidden, out=n_actions, out_scale=0.01),
-        critic=RecurrentHead(hidden=hidden, out=n_actions, out_scale=0.1, dueling=True),
+        critic=RecurrentHead(hidden=hidden, out=n_actions, out_scale=0.1, dueling=dueling),
         encoder=RecurrentHead(hidden=hidden, out=2 * message_dim, out_scale=0.1),
         decoder=ActionDecoder(hidden=hidden, n_actions=n_actions),
     )
