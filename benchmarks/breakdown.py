@@ -2,11 +2,21 @@
 
     python -m benchmarks.breakdown [--n-envs 1024] [--out benchmarks/profile.json] [--quick]
 
-Each piece is jitted on its own, fed the inputs it sees inside ``LocationEnv.step`` (or the
-trainer's ``update_step``), and timed best-of-N after compilation; the whole step (update) is
-timed the same way. Pieces fused inside the whole step can overlap, so their sum need not equal
-the whole exactly. For a timeline of one call, wrap it in ``jax.profiler.trace(dir)`` and open
-the trace in Perfetto/TensorBoard.
+Every piece is the library's own function, jitted (and vmapped over episodes) on its own, fed
+the inputs it sees inside ``LocationEnv.step`` (or the trainer's ``update_step``), and timed
+best-of-N after compilation (:func:`dpdjax.timing.best_of`):
+
+* env step: ``env.move``, ``world.scenario``, ``env.sense``, ``env.track``, ``env.observe``,
+  ``env.reward(error_bound(...))`` and the step's info, then the whole ``env.step``, and
+  ``env.reset`` amortised over an episode;
+* update: ``dpdjax.train.rollout`` (and, inside it, the environment alone,
+  ``dpdjax.env.random_rollout``, and the policy networks alone), ``compute_targets``, one
+  ``gradient_step`` on one minibatch (an update does n_epochs x n_minibatches of them), and the
+  whole update (``update_step`` in ``make_chunk(config, 1)``).
+
+Pieces fused inside the whole step can overlap, so their sum need not equal the whole exactly.
+For a timeline of one call, wrap it in ``jax.profiler.trace(dir)`` and open the trace in
+Perfetto/TensorBoard.
 """
 
 from __future__ import annotations
@@ -15,45 +25,23 @@ import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import sys
-
-if __package__ in (None, ""):  # run as a script: python benchmarks/breakdown.py
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
 import argparse
 import datetime
-import json
-import time
-from typing import Dict, List, Tuple
+import sys
+from typing import Dict, List
 
 import jax
 import jax.numpy as jnp
-import optax
 
-from benchmarks.env_throughput import make_rollout
+from dpdjax.config import PRESETS
 from dpdjax.crlb import error_bound
-from dpdjax.env import EnvConfig, LocationEnv, known_scenario
-from dpdjax.estimator import refine
-from dpdjax.physics import sample_statistic
-from dpdjax.train import (PRESETS, SAMPLE, HParams, compute_targets, init_carry, init_runner, loss_fn,
-                          make_chunk, make_learner, make_optimizer, network_step, rollout)
+from dpdjax.env import EnvConfig, LocationEnv, random_rollout
+from dpdjax.runio import atomic_write_json
+from dpdjax.timing import best_of
+from dpdjax.train import (SAMPLE, compute_targets, gradient_step, init_carry, init_runner, make_chunk,
+                          make_components, network_step, rollout)
 
 DEFAULT_OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "profile.json")
-
-
-def timed(fn, *args, repeats: int = 5) -> Tuple[float, float]:
-    """Best (wall, process CPU) seconds of ``repeats`` calls of the jitted ``fn(*args)`` after a warm-up.
-
-    The CPU time (all threads of this process) is reported beside the wall time: on a shared,
-    oversubscribed machine it is the steadier measure of where the work goes.
-    """
-    jax.block_until_ready(fn(*args))
-    wall, cpu = float("inf"), float("inf")
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        jax.block_until_ready(fn(*args))
-        wall, cpu = min(wall, time.perf_counter() - t0), min(cpu, time.process_time() - c0)
-    return wall, cpu
 
 
 def log(msg: str) -> None:
@@ -67,53 +55,45 @@ def profile_env_step(n_envs: int, repeats: int) -> List[Dict]:
     env = LocationEnv(EnvConfig())
     params = env.default_params()
     world = params.world
-    L, A = env.config.n_stations, env.config.n_actions
-    h = world.half_extent
-    bounds = ((-h, h), (-h, h))
+    L, A, T = env.config.n_stations, env.config.n_actions, env.config.t_max
     vm = lambda f, in_axes: jax.jit(jax.vmap(f, in_axes=in_axes))
     key = jax.random.PRNGKey(0)
     k_reset, k_act, k_step = jax.random.split(key, 3)
-    obs, state = vm(env.reset, (0, None))(jax.random.split(k_reset, n_envs), params)
+    reset = vm(env.reset, (0, None))
+    obs, state = reset(jax.random.split(k_reset, n_envs), params)
     actions = jax.random.randint(k_act, (n_envs, L), 0, A)
     keys = jax.random.split(k_step, n_envs)
 
-    # The inputs of each piece, computed once (the same sequence as LocationEnv.step).
-    stations = vm(lambda s, a, w: env.move(s, a, w), (0, 0, None))(state.stations, actions, world)
-    truth = vm(lambda s, w: w.scenario(s), (0, None))(stations, world)
-    u, noise_hat = vm(sample_statistic, (0, 0))(keys, truth)
-    known = vm(lambda s, nh, w: known_scenario(w, s, nh), (0, 0, None))(stations, noise_hat, world)
-    estimate = vm(lambda uu, kn, p: refine(uu, kn, p, radius=200.0, n_iter=env.config.n_track, bounds=bounds),
-                  (0, 0, 0))(u, known, state.estimate)
-    dof = float((truth.n_snapshots - 1) * truth.n_bins * truth.n_elements)
+    move = vm(env.move, (0, 0, None))
+    scenario = vm(lambda s, w: w.scenario(s), (0, None))
+    sense = vm(env.sense, (0, None, 0))
+    track = vm(env.track, (0, 0, 0, None))
+    observe = vm(env.observe, (0, 0, 0, 0, None))
+    reward = vm(lambda truth: env.reward(error_bound(truth)), (0,))
+    info = vm(lambda s, e, w: (w.in_low_snr(s), jnp.linalg.norm(e - w.emitter)), (0, 0, None))
+    step = vm(env.step, (0, 0, 0, None))
+
+    # The inputs of each piece, computed once, in the order env.step calls them.
+    stations = move(state.stations, actions, world)
+    truth = scenario(stations, world)
+    u, known = sense(keys, world, truth)
+    estimate = track(u, known, state.estimate, world)
 
     pieces = [
-        ("move (actions, clip, forbidden disc)", vm(lambda s, a, w: env.move(s, a, w), (0, 0, None)),
-         (state.stations, actions, world)),
-        ("true scenario (gains, noise field, array axes)", vm(lambda s, w: w.scenario(s), (0, None)),
-         (stations, world)),
-        ("signal sampling: sample_statistic (all)", vm(sample_statistic, (0, 0)), (keys, truth)),
-        ("  of which the noise-estimate gamma draw", vm(lambda k: jax.random.gamma(k, dof, (L,)), (0,)), (keys,)),
-        ("known scenario", vm(lambda s, nh, w: known_scenario(w, s, nh), (0, 0, None)), (stations, noise_hat, world)),
-        ("DPD tracker: refine, 1 Newton step", vm(lambda uu, kn, p: refine(uu, kn, p, radius=200.0,
-                                                                           n_iter=env.config.n_track, bounds=bounds),
-                                                  (0, 0, 0)), (u, known, state.estimate)),
-        ("observation features (SNR, bearing, positions)",
-         vm(lambda uu, kn, t, e, w: env._observe(uu, kn, t + 1, e, w), (0, 0, 0, 0, None)),
-         (u, known, state.t, estimate, world)),
-        ("reward: error_bound (closed-form CRLB) + log", vm(lambda tr: env.reward(error_bound(tr)), (0,)), (truth,)),
-        ("info (in_low_snr, estimate error)",
-         vm(lambda s, e, w: (w.in_low_snr(s), jnp.linalg.norm(e - w.emitter)), (0, 0, None)),
-         (stations, estimate, world)),
+        ("env.move (actions, clip, forbidden disc)", move, (state.stations, actions, world)),
+        ("world.scenario: true scenario (gains, noise field, array axes)", scenario, (stations, world)),
+        ("env.sense: sample_statistic + known scenario", sense, (keys, world, truth)),
+        (f"env.track: DPD tracker, {env.config.n_track} Newton step(s)", track, (u, known, state.estimate, world)),
+        ("env.observe: features (SNR, bearing, positions)", observe, (u, known, state.t + 1, estimate, world)),
+        ("env.reward(error_bound): closed-form CRLB + log", reward, (truth,)),
+        ("info (in_low_snr, estimate error)", info, (stations, estimate, world)),
     ]
-    step = vm(lambda k, s, a, p: env.step(k, s, a, p), (0, 0, 0, None))
     log(f"profile: env step pieces, {n_envs} episodes")
-    (w_step, c_step) = timed(step, keys, state, actions, params, repeats=repeats)
-    reset = vm(env.reset, (0, None))
-    T = env.config.t_max
+    w_step, c_step = best_of(step, keys, state, actions, params, repeats=repeats)
     pieces.append((f"env.reset (whole-map DPD grid search), once per episode: per {T} steps", reset, (keys, params)))
     out = []
     for i, (name, fn, args) in enumerate(pieces):
-        w, c = timed(fn, *args, repeats=repeats)
+        w, c = best_of(fn, *args, repeats=repeats)
         per = n_envs * (T if i == len(pieces) - 1 else 1)  # the reset is amortised over an episode
         out.append(dict(piece=name, seconds=w, cpu_seconds=c, us_per_env_step=1e6 * w / per,
                         cpu_us_per_env_step=1e6 * c / per, fraction=w * n_envs / per / w_step,
@@ -127,62 +107,44 @@ def profile_env_step(n_envs: int, repeats: int) -> List[Dict]:
 # ---------------------------------------------------------------------------------------
 # ONE PAPER-PRESET UPDATE
 # ---------------------------------------------------------------------------------------
-def gradient_steps(learner, params, opt_state, traj, targets, key, hp):
-    """The n_epochs x n_minibatches gradient steps of ``dpdjax.train.update_step``."""
-    cfg = learner.config
-    opt = make_optimizer(hp)
-    mb = cfg.n_envs // cfg.n_minibatches
-
-    def epoch(carry, k):
-        perm = jax.random.permutation(k, cfg.n_envs).reshape(cfg.n_minibatches, mb)
-
-        def minibatch(carry, idx):
-            params, opt_state = carry
-            take = lambda x: jnp.take(x, idx, axis=1)
-            grads = jax.grad(lambda p: loss_fn(p, learner, jax.tree.map(take, traj), jax.tree.map(take, targets),
-                                               hp)[0])(params)
-            updates, opt_state = opt.update(grads, opt_state, params)
-            return (optax.apply_updates(params, updates), opt_state), None
-
-        return jax.lax.scan(minibatch, carry, perm)[0], None
-
-    return jax.lax.scan(epoch, (params, opt_state), jax.random.split(key, cfg.n_epochs))[0]
-
-
 def profile_update(preset: str, repeats: int) -> List[Dict]:
-    config = PRESETS[preset]
-    learner = make_learner(config)
-    hp = HParams()
-    runner = init_runner(learner, jax.random.PRNGKey(0), hp)
+    config, hp = PRESETS[preset].config, PRESETS[preset].hparams
+    parts = make_components(config)
+    runner = init_runner(parts, jax.random.PRNGKey(0), hp)
     n, T = config.n_envs, config.env.t_max
+    mb = n // config.n_minibatches
+    steps = config.n_epochs * config.n_minibatches
     key = jax.random.PRNGKey(1)
     log(f"profile: {preset} preset update (n_envs={n}, t_max={T})")
-    roll = jax.jit(lambda p, k: rollout(learner, p, k, n_envs=n, mode=SAMPLE))
+    roll = jax.jit(lambda p, k: rollout(parts, p, k, n_envs=n, mode=SAMPLE))
     traj = roll(runner.params, key)
-    targets_fn = jax.jit(lambda p, tr, hp: compute_targets(learner, p, tr, hp))
+    targets_fn = jax.jit(lambda p, tr, hp: compute_targets(parts, p, tr, hp))
     targets = targets_fn(runner.params, traj, hp)
-    grads_fn = jax.jit(lambda p, o, tr, tg, k, hp: gradient_steps(learner, p, o, tr, tg, k, hp))
+    grad_fn = jax.jit(lambda p, o, tr, tg, hp, idx: gradient_step(parts, p, o, tr, tg, hp, idx))
+    idx = jax.random.permutation(key, n)[:mb]  # one minibatch, as update_step draws them
+    env_only = jax.jit(lambda k: random_rollout(parts.env, parts.env.default_params(), k, n_envs=n, steps=T))
 
     def policy_forward(p, tr):  # the rollout's network calls alone, on the rollout's observations
         def body(carry, inp):
             obs, first, eps = inp
-            carry, logits, _, _, _ = network_step(learner, p, carry, obs, first, eps, with_critic=False)
+            carry, logits, _, _, _ = network_step(parts, p, carry, obs, first, eps, with_critic=False)
             return carry, logits
         return jax.lax.scan(body, init_carry(config, n), (tr.obs, tr.first, tr.eps))[1]
 
-    env_only = make_rollout(learner.env, learner.env.default_params(), n, T)
-    chunk = make_chunk(config, 1)
-
-    steps = config.n_epochs * config.n_minibatches
     rows = [("rollout (reset + t_max env steps + policy)", roll, (runner.params, key)),
-            ("  of which the environment alone (random policy)", env_only, (key,)),
+            ("  of which the environment alone (random_rollout)", env_only, (key,)),
             ("  of which the policy networks alone (encoder + actor GRUs)", jax.jit(policy_forward),
              (runner.params, traj)),
-            ("targets (critic/actor forward over the rollout, TD(lambda))", targets_fn, (runner.params, traj, hp)),
-            (f"gradient steps ({config.n_epochs} epochs x {config.n_minibatches} minibatches, BPTT over t_max)",
-             grads_fn, (runner.params, runner.opt_state, traj, targets, key, hp)),
-            ("whole update (one jit: make_chunk(config, 1))", chunk, (runner, hp))]
-    times = [(name,) + timed(fn, *args, repeats=repeats) for name, fn, args in rows]
+            ("compute_targets (critic/actor forward over the rollout, TD(lambda))", targets_fn,
+             (runner.params, traj, hp)),
+            (f"gradient_step: one minibatch of {mb} episodes (BPTT over t_max)", grad_fn,
+             (runner.params, runner.opt_state, traj, targets, hp, idx)),
+            ("whole update (update_step, one jit: make_chunk(config, 1))", make_chunk(config, 1), (runner, hp))]
+    times = [(name,) + best_of(fn, *args, repeats=repeats) for name, fn, args in rows]
+    # The update's gradient phase: n_epochs x n_minibatches of the measured gradient_step.
+    _, w_one, c_one = times[-2]
+    times.insert(-1, (f"  gradient phase: {steps} x gradient_step ({config.n_epochs} epoch(s) x "
+                      f"{config.n_minibatches} minibatch(es); derived)", steps * w_one, steps * c_one))
     w_up, c_up = times[-1][1], times[-1][2]
     return [dict(piece=name, seconds=w, cpu_seconds=c, fraction=w / w_up, cpu_fraction=c / c_up,
                  env_steps_per_s=n * T / w, gradient_steps=steps) for name, w, c in times]
@@ -200,7 +162,7 @@ def print_profile(title: str, rows: List[Dict], per_step: bool) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--n-envs", type=int, default=1024)
-    p.add_argument("--preset", default="paper")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="paper")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--quick", action="store_true", help="64 episodes and the test preset")
     p.add_argument("--out", default=DEFAULT_OUT)
@@ -217,8 +179,7 @@ def main(argv=None) -> int:
                   "per env-step):", env_rows, True)
     print_profile(f"{preset} preset update (% of the whole update):", upd_rows, False)
     print(f"\nload average {load0[0]:.2f} -> {result['loadavg_end'][0]:.2f}")
-    with open(a.out, "w") as f:
-        json.dump(result, f, indent=1)
+    atomic_write_json(a.out, result, indent=1)
     print(f"wrote {a.out}")
     return 0
 

@@ -3,52 +3,37 @@
     python -m benchmarks.env_throughput [--n-envs 1024 4096] [--steps 100]
 
 One env-step = one step of one episode (all L stations move, sense, observe, the central
-station refines its DPD estimate, and the reward is computed). Observations are consumed so
-that XLA cannot drop them as dead code.
+station refines its DPD estimate, and the reward is computed): :func:`dpdjax.env.random_rollout`,
+which consumes the observations so that XLA cannot drop them as dead code.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import time
 
 import jax
 
-from dpdjax.env import EnvConfig, LocationEnv
+from dpdjax.env import EnvConfig, LocationEnv, random_rollout
+from dpdjax.timing import best_of
 
 
-def make_rollout(env, params, n_envs: int, steps: int):
-    def rollout(key):
-        k0, key = jax.random.split(key)
-        obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k0, n_envs), params)
-
-        def body(state, k):
-            ka, ks = jax.random.split(k)
-            a = jax.random.randint(ka, (n_envs, env.config.n_stations), 0, env.config.n_actions)
-            obs, state, r, done, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
-                jax.random.split(ks, n_envs), state, a, params)
-            # Consume the observations and the DPD estimate too, or XLA drops them as dead code.
-            return state, r.mean() + 0.0 * (obs.central.sum() + obs.agents.sum() + state.estimate.sum())
-
-        return jax.lax.scan(body, state, jax.random.split(key, steps))[1]
-
-    return jax.jit(rollout)
+def rollout_program(n_envs: int, steps: int):
+    """The jitted ``key -> mean reward per step [steps]`` of ``n_envs`` random-policy episodes of
+    ``steps`` steps on the default map."""
+    env = LocationEnv(EnvConfig(t_max=steps))
+    return jax.jit(functools.partial(random_rollout, env, env.default_params(), n_envs=n_envs, steps=steps))
 
 
 def measure(n_envs: int, steps: int = 100, repeats: int = 3) -> dict:
-    env = LocationEnv(EnvConfig(t_max=steps))
-    params = env.default_params()
-    f = make_rollout(env, params, n_envs, steps)
+    key = jax.random.PRNGKey(0)
     t0 = time.perf_counter()
-    jax.block_until_ready(f(jax.random.PRNGKey(0)))
+    f = rollout_program(n_envs, steps).lower(key).compile()
     compile_s = time.perf_counter() - t0
-    best = float("inf")
-    for i in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(jax.random.PRNGKey(i + 1)))
-        best = min(best, time.perf_counter() - t0)
-    return dict(n_envs=n_envs, steps=steps, seconds=best, compile_s=compile_s,
+    best, cpu = best_of(f, key, repeats=repeats)
+    return dict(n_envs=n_envs, steps=steps, seconds=best, cpu_seconds=cpu, compile_s=compile_s,
                 env_steps_per_s=n_envs * steps / best)
 
 

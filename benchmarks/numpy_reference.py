@@ -1,6 +1,7 @@
 """Reference NumPy/SciPy implementations: the baselines the benchmarks measure dpdjax against.
 
-Written the straightforward way, in float64, from DESIGN.md alone (not from dpdjax's code):
+Written the straightforward way, in float64, independently of dpdjax's code, from the design in
+docs/design.md §2-4, §6:
 
 * :func:`crlb_eq15` — the corrected eq. 15 with explicit matrices, rows ordered (j, l, m):
   Gamma, H, W_bar, A_bar, D_bar, the projector P_perp = I - A_bar A_bar^+, Omega, and
@@ -85,7 +86,7 @@ def from_world(world) -> NpWorld:
 
 
 # ---------------------------------------------------------------------------------------
-# WORLD AND SIGNAL MODEL (DESIGN.md sections 1 and 4)
+# WORLD AND SIGNAL MODEL (docs/design.md §1, §2 and §6)
 # ---------------------------------------------------------------------------------------
 def element_offsets(n_elements: int, carrier_hz: float) -> np.ndarray:
     """d_m = (m - (M-1)/2) lambda_c / 2.  [M] m."""
@@ -147,7 +148,7 @@ def response_gradient(sc: NpScenario, point: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------
-# EQ. 15, CORRECTED (DESIGN.md section 3)
+# EQ. 15, CORRECTED (docs/design.md §4)
 # ---------------------------------------------------------------------------------------
 def _rows_jlm(x: np.ndarray) -> np.ndarray:
     """[L, J, M] -> [J*L*M], rows ordered (j, l, m)."""
@@ -214,7 +215,7 @@ def bound_gradient_fd(world: NpWorld, stations: np.ndarray, step: float = 0.01) 
 
 
 # ---------------------------------------------------------------------------------------
-# DPD, EQ. 12-14 (DESIGN.md section 2)
+# DPD, EQ. 12-14 (docs/design.md §3)
 # ---------------------------------------------------------------------------------------
 def dpd_statistic(z: np.ndarray, sc: NpScenario) -> np.ndarray:
     """u_l(j) = sum_k conj(s(j,k)) z_l(j,k) / S_j.  z [L, J, K, M] -> [L, J, M]."""

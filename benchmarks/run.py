@@ -1,7 +1,6 @@
 """The benchmark suite: dpdjax and a straightforward baseline, measured side by side in one run.
 
     python -m benchmarks.run [--quick] [--only {crlb,dpd,env,train} ...] [--out benchmarks/results.json]
-    python benchmarks/run.py ...                                   (the same)
 
 Groups (each row times dpdjax and its baseline in the same process):
 
@@ -14,7 +13,8 @@ Groups (each row times dpdjax and its baseline in the same process):
   against a NumPy brute-force grid (direct eq. 14 sum) plus scipy Nelder-Mead, at equal
   accuracy (both RMSEs reported); eq. 14 cost evaluations per second and their FLOP rate as a
   fraction of a measured f32 matmul.
-* env   — random-policy env-steps/s of the vmapped environment against the same environment
+* env   — random-policy env-steps/s of the vmapped environment (``dpdjax.env.random_rollout``,
+  as in ``benchmarks.env_throughput``) against the same environment
   stepped one episode at a time from a Python loop (a jitted single-episode step).
 * train — env-steps/s of the paper preset's update (rollout + VDN/IB update) against the same
   update with one episode per update (no vectorisation); compile time; scaling tables.
@@ -32,20 +32,15 @@ import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy is imported (see the docstring)
 
-import sys
-
-if __package__ in (None, ""):  # run as a script: python benchmarks/run.py
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
 import argparse
 import dataclasses
 import datetime
-import json
 import math
 import platform
+import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable, Dict, List
+from typing import Dict, List
 
 import jax
 import jax.numpy as jnp
@@ -54,12 +49,15 @@ import numpy as np
 import scipy
 
 from benchmarks import numpy_reference as ref
-from benchmarks.env_throughput import make_rollout
+from benchmarks.env_throughput import rollout_program
+from dpdjax.config import PRESETS, HParams, TrainConfig
 from dpdjax.crlb import crlb, error_bound
 from dpdjax.env import EnvConfig, LocationEnv
 from dpdjax.estimator import DEFAULT_RESOLUTION, dpd_cost, estimate, grid_points
 from dpdjax.physics import World, synthesize
-from dpdjax.train import PRESETS, HParams, TrainConfig, init_runner, make_chunk, make_learner
+from dpdjax.runio import atomic_write_json
+from dpdjax.timing import best_of
+from dpdjax.train import init_runner, make_chunk, make_components
 
 GROUPS = ("crlb", "dpd", "env", "train")
 DEFAULT_OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results.json")
@@ -119,27 +117,13 @@ def expected_rows(sizes: Sizes, groups=GROUPS) -> List[str]:
 # ---------------------------------------------------------------------------------------
 # TIMING
 # ---------------------------------------------------------------------------------------
-def best_time(fn: Callable[[], object], repeats: int) -> float:
-    """Best wall time of ``repeats`` calls of ``fn`` (which must block until its result is ready)."""
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
 def jax_time(fn, *args, repeats: int) -> tuple:
-    """(compile-and-first-call seconds, best seconds of ``repeats`` further calls, last output)."""
+    """(compile-and-first-call seconds, best wall seconds of ``repeats`` calls after a warm-up
+    (:func:`dpdjax.timing.best_of`), the first call's output) of a jitted ``fn``."""
     t0 = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
     first = time.perf_counter() - t0
-    holder = {}
-
-    def call():
-        holder["out"] = jax.block_until_ready(fn(*args))
-
-    return first, best_time(call, repeats), holder.get("out", out)
+    return first, best_of(fn, *args, repeats=repeats)[0], out
 
 
 def row(name: str, *, group: str, what: str, dpdjax: float, baseline, units: str, baseline_what: str = "",
@@ -316,10 +300,9 @@ def bench_dpd(sizes: Sizes) -> Dict:
     cost_fn = jax.jit(jax.vmap(dpd_cost, in_axes=(0, None, None)))
     _, t_cost, c_jax = jax_time(cost_fn, z[:nc], sc, pts, repeats=sizes.repeats)
     pts_np = np.asarray(pts, np.float64)
-    holder = {}
-    t_cost_np = best_time(lambda: holder.__setitem__("c", ref.dpd_cost(z_np[0], nsc, pts_np)),
-                          max(1, sizes.repeats - 1))
-    c_err = float(np.max(np.abs(np.asarray(c_jax[0]) - holder["c"])) / np.max(np.abs(holder["c"])))
+    c_np = ref.dpd_cost(z_np[0], nsc, pts_np)
+    t_cost_np = best_of(ref.dpd_cost, z_np[0], nsc, pts_np, repeats=max(1, sizes.repeats - 1))[0]
+    c_err = float(np.max(np.abs(np.asarray(c_jax[0]) - c_np)) / np.max(np.abs(c_np)))
     evals_jax = nc * G * L / t_cost
     flop = flops_per_cost_eval(J, M)
     rows.append(row("dpd_cost", group="dpd", what="dpdjax.estimator.dpd_cost (direct eq. 14), jit+vmap, f32",
@@ -409,8 +392,7 @@ def env_python_loop(step, reset, n_steps: int, t_max: int) -> Dict:
 
 def bench_env(sizes: Sizes) -> Dict:
     steps = sizes.env_steps
-    env = LocationEnv(EnvConfig(t_max=steps))
-    lowered = {f"rollout_{n}": make_rollout(env, env.default_params(), n, steps).lower(jax.random.PRNGKey(0))
+    lowered = {f"rollout_{n}": rollout_program(n, steps).lower(jax.random.PRNGKey(0))
                for n in sizes.env_n_envs}  # benchmarks.env_throughput's random-policy rollout
     lowered.update(env_loop_programs(steps))
     log(f"env: compiling {len(lowered)} programs two at a time")
@@ -421,9 +403,8 @@ def bench_env(sizes: Sizes) -> Dict:
     for n in sizes.env_n_envs:
         log(f"env: {n} episodes vmapped, {steps} steps")
         f, compile_s = progs[f"rollout_{n}"]
-        keys = iter(range(1, sizes.env_repeats + 1))
-        t = best_time(lambda: jax.block_until_ready(f(jax.random.PRNGKey(next(keys)))), sizes.env_repeats)
-        r = dict(env_steps_per_s=n * steps / t, seconds=t, compile_s_concurrent=compile_s)
+        t, cpu = best_of(f, jax.random.PRNGKey(1), repeats=sizes.env_repeats)
+        r = dict(env_steps_per_s=n * steps / t, seconds=t, cpu_seconds=cpu, compile_s_concurrent=compile_s)
         rows.append(row(f"env_steps_{n}", group="env",
                         what=f"random policy, {n} episodes vmapped in one jitted scan (reset, obs, tracker, reward)",
                         dpdjax=r["env_steps_per_s"], baseline=base["env_steps_per_s"], units="env-steps/s",
@@ -439,27 +420,27 @@ def bench_env(sizes: Sizes) -> Dict:
 def lower_chunk(config: TrainConfig, updates: int):
     """(lowered chunk of ``updates`` updates, its runner, hparams)."""
     hp = HParams()
-    runner = init_runner(make_learner(config), jax.random.PRNGKey(0), hp)
+    runner = init_runner(make_components(config), jax.random.PRNGKey(0), hp)
     return make_chunk(config, updates).lower(runner, hp), runner, hp
 
 
 def train_throughput(config: TrainConfig, updates: int, compiled, compile_s: float, runner, hp, repeats: int) -> Dict:
     """env-steps/s of a compiled chunk of ``updates`` updates."""
-    t = best_time(lambda: jax.block_until_ready(compiled(runner, hp)), repeats)
+    t, cpu = best_of(compiled, runner, hp, repeats=repeats)
     return dict(n_envs=config.n_envs, n_stations=config.env.n_stations, t_max=config.env.t_max,
-                updates=updates, seconds=t, compile_s=compile_s,
+                updates=updates, seconds=t, cpu_seconds=cpu, compile_s=compile_s,
                 env_steps_per_s=updates * config.env_steps_per_update / t)
 
 
 def bench_train(sizes: Sizes) -> Dict:
-    preset = PRESETS[sizes.train_preset]
+    train_config = PRESETS[sizes.train_preset].config
     replace_env = lambda cfg, **kw: dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, **kw))
     # (name, config, updates per chunk, timed repeats)
-    jobs = [("paper", preset, 1, sizes.repeats - 1),
-            ("baseline", dataclasses.replace(preset, n_envs=1, n_minibatches=1), sizes.train_baseline_updates, 2)]
-    jobs += [(f"envs_{n}", dataclasses.replace(replace_env(preset, t_max=sizes.scaling_t_max), n_envs=n), 1,
+    jobs = [("paper", train_config, 1, sizes.repeats - 1),
+            ("baseline", dataclasses.replace(train_config, n_envs=1, n_minibatches=1), sizes.train_baseline_updates, 2)]
+    jobs += [(f"envs_{n}", dataclasses.replace(replace_env(train_config, t_max=sizes.scaling_t_max), n_envs=n), 1,
               1 if n >= 4096 else 2) for n in sizes.scaling_envs]
-    jobs += [(f"stations_{L}", dataclasses.replace(replace_env(preset, n_stations=L, t_max=sizes.scaling_t_max),
+    jobs += [(f"stations_{L}", dataclasses.replace(replace_env(train_config, n_stations=L, t_max=sizes.scaling_t_max),
                                                    n_envs=sizes.scaling_stations_n_envs), 1, 1)
              for L in sizes.scaling_stations]
     # Identical configurations (e.g. 3 stations at 1024 episodes, in both tables) are measured once.
@@ -484,7 +465,7 @@ def bench_train(sizes: Sizes) -> Dict:
     compile_note = ("compiled concurrently with another trainer (--quick)" if sizes.concurrent_compile
                     else "compiled alone")
     rows = [row("train_paper", group="train",
-                what=f"{sizes.train_preset} preset update (rollout + VDN/IB update), n_envs={preset.n_envs}",
+                what=f"{sizes.train_preset} preset update (rollout + VDN/IB update), n_envs={train_config.n_envs}",
                 dpdjax=vec["env_steps_per_s"], baseline=base["env_steps_per_s"], units="env-steps/s",
                 baseline_what="the same update at n_envs=1, n_minibatches=1 (no vectorisation)",
                 target=">= 20,000 env-steps/s (absolute)", target_kind="absolute", target_value=20_000.0,
@@ -495,7 +476,7 @@ def bench_train(sizes: Sizes) -> Dict:
     by_envs = [results[same[f"envs_{n}"]] for n in sizes.scaling_envs]
     by_stations = [results[same[f"stations_{L}"]] for L in sizes.scaling_stations]
     note = (f"scaling tables: {sizes.train_preset} preset with t_max={sizes.scaling_t_max} (not "
-            f"{preset.env.t_max}) and one update per measurement, to keep the run short; their trainers "
+            f"{train_config.env.t_max}) and one update per measurement, to keep the run short; their trainers "
             f"compiled two at a time, so their compile times are inflated")
     return dict(rows=rows, tables=dict(train_scaling_envs=by_envs, train_scaling_stations=by_stations,
                                        note=note if (by_envs or by_stations) else "scaling skipped (--quick)"))
@@ -599,8 +580,7 @@ def main(argv=None) -> int:
     result["wall_s"] = time.perf_counter() - t_start
     print_table(result)
     os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
-    with open(a.out, "w") as f:
-        json.dump(result, f, indent=1)
+    atomic_write_json(a.out, result, indent=1)
     print(f"\nwrote {a.out} ({result['wall_s']:.0f} s)")
     return 0
 

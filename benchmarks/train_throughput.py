@@ -1,7 +1,9 @@
 """Training throughput of the paper preset: env-steps per second of the full update
 (rollout plus the VDN/IB actor-critic update), and the trainer's compile time.
 
-    python -m benchmarks.train_throughput [--updates 5]
+    python -m benchmarks.train_throughput [--preset paper] [--updates 5]
+
+:func:`measure` also serves ``benchmarks.sharding_speedup`` (episodes split over devices).
 """
 
 from __future__ import annotations
@@ -12,32 +14,31 @@ import time
 
 import jax
 
-from dpdjax.train import PRESETS, HParams, init_runner, make_chunk, make_learner
+from dpdjax.config import PRESETS
+from dpdjax.sharding import episode_mesh, replicate
+from dpdjax.timing import best_of
+from dpdjax.train import init_runner, make_chunk, make_components
 
 
-def measure(preset: str = "paper", updates: int = 5) -> dict:
-    config = PRESETS[preset]
-    hp = HParams()
-    runner = init_runner(make_learner(config), jax.random.PRNGKey(0), hp)
-    chunk = make_chunk(config, updates)
+def measure(preset: str = "paper", updates: int = 5, n_devices: int = 1) -> dict:
+    """env-steps/s of a compiled chunk of ``updates`` updates of the preset (one warm-up call,
+    then one timed), its episodes split over ``n_devices`` devices (1: no mesh)."""
+    config, hp = PRESETS[preset].config, PRESETS[preset].hparams
+    mesh = episode_mesh(n_devices) if n_devices > 1 else None
+    runner = replicate(init_runner(make_components(config, mesh), jax.random.PRNGKey(0), hp), mesh)
     t0 = time.perf_counter()
-    lowered = chunk.lower(runner, hp)
-    compiled = lowered.compile()
+    compiled = make_chunk(config, updates, mesh).lower(runner, hp).compile()
     compile_s = time.perf_counter() - t0
-    runner, m = compiled(runner, hp)
-    jax.block_until_ready(m)
-    t0 = time.perf_counter()
-    runner, m = compiled(runner, hp)
-    jax.block_until_ready(m)
-    dt = time.perf_counter() - t0
+    dt, cpu = best_of(compiled, runner, hp, repeats=1)
     steps = updates * config.env_steps_per_update
-    return dict(preset=preset, updates=updates, n_envs=config.n_envs, t_max=config.env.t_max,
-                seconds=dt, compile_s=compile_s, env_steps_per_s=steps / dt, device=str(jax.devices()[0]))
+    return dict(preset=preset, devices=n_devices, updates=updates, n_envs=config.n_envs, t_max=config.env.t_max,
+                seconds=dt, cpu_seconds=cpu, compile_s=compile_s, env_steps_per_s=steps / dt,
+                device=str(jax.devices()[0]))
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--preset", default="paper")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="paper")
     p.add_argument("--updates", type=int, default=5)
     a = p.parse_args()
     r = measure(a.preset, a.updates)

@@ -84,6 +84,13 @@ def run_config(config: TrainConfig, hparams: HParams, *, preset: str, seed: int)
                 hparams=hparams_to_dict(hparams))
 
 
+def normalize_run_config(saved: dict) -> dict:
+    """A stored config.json in today's form: fields added since it was written take their
+    defaults, so comparing two runs' configs compares what they train."""
+    return run_config(config_from_dict(saved["train"]), hparams_from_dict(saved.get("hparams", {})),
+                      preset=saved["preset"], seed=saved["seed"])
+
+
 # ---------------------------------------------------------------------------------------
 # METRICS
 # ---------------------------------------------------------------------------------------

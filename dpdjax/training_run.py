@@ -22,7 +22,7 @@ from dpdjax.errors import Interrupted, UsageError
 from dpdjax.evaluation import evaluate, summarize
 from dpdjax.plotting import plot_learning_curve
 from dpdjax.runio import (CHECKPOINTS, CONFIG_FILE, METRICS_FILE, SUMMARY_FILE, atomic_write_json, checkpoint_manager,
-                          params_digest, read_metrics, read_run_config, restore_latest, run_config, save_checkpoint,
+                          normalize_run_config, params_digest, read_metrics, read_run_config, restore_latest, run_config, save_checkpoint,
                           write_metrics)
 from dpdjax.sharding import episode_mesh, replicate, to_host
 from dpdjax.signals import Guard
@@ -78,7 +78,7 @@ def _check_directory(out: str, cfg_json: dict, resume: bool) -> None:
     if resume:
         if not os.path.exists(cfg_path):
             raise UsageError(f"--resume: {cfg_path} not found (nothing to resume)")
-        saved = read_run_config(out)
+        saved = normalize_run_config(read_run_config(out))
         if saved != cfg_json:
             diff = sorted(k for k in set(saved) | set(cfg_json) if saved.get(k) != cfg_json.get(k))
             raise UsageError(f"--resume: {out} was written with another config (differs in {diff}); "

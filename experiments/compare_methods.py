@@ -1,7 +1,7 @@
 """Comparison table: final error bounds of the trained agents and the geometry baselines, on
 the default map and on held-out random maps, and the message size with and without the IB term.
 
-    python experiments/compare_methods.py --preset {quick,paper} --out DIR [--runs runs] [--seeds 0 1 2 3 4]
+    python -m experiments.compare_methods --preset {quick,paper} --out DIR [--runs runs] [--seeds 0 1 2 3 4]
 
 Methods: agents with messages and naive agents (paper: RUNS/paper_{comm,naive}_s{seed}),
 agents with messages trained without the IB term (``HParams(ib_lambda=0)``, first seed;
@@ -14,24 +14,26 @@ eval_seed); the per-seed mean over starts is averaged over seeds. Baselines run 
 optimiser keys (the circle rule with n_static ring phases). Held-out maps: n_static maps
 ``World.random(fold_in(PRNGKey(777), i))`` (training saw only the default map), agents from
 starts_per_map starts each, baselines once per map; the ratio to the oracle is taken per map.
-Each std says what it is over (``std_over``).
+Each std says what it is over (``std_over``) and lists those values (``values``).
 
 Writes DIR/compare_methods.json, DIR/compare_methods.md (the tables) and DIR/compare_methods.png.
 """
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
-if __package__ in (None, ""):  # run as a script: make `experiments` importable
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 import numpy as np
 
-from dpdjax.cli import CLUMP_M, min_separation
-from experiments import common
+from dpdjax.baselines.suite import SuiteResult, run_suite
+from dpdjax.evaluation import CLUMP_M, heldout_worlds, min_separation, repeat_worlds
+from dpdjax.plotting import new_figure
+from dpdjax.runio import atomic_write_json, atomic_write_text
+from experiments import cli
+from experiments.rollouts import default_worlds, evaluate_run
+from experiments.runs import VARIANT_LABELS, VARIANTS
+from experiments.stats import final_mean
 
 NAME = "compare_methods"
 ORACLE = "gradient (true world, oracle)"
@@ -44,7 +46,7 @@ def agent_rows(preset, runs, worlds, n_maps):
     for variant, rs in runs.items():
         per_seed, low, shared, walls = [], [], [], []
         for r in rs:
-            greedy, rand, c_s, r_s = common.evaluate_run(preset, r, worlds)
+            greedy, rand, c_s, r_s = evaluate_run(preset, r, worlds)
             b = np.asarray(greedy.bounds[-1], np.float64).reshape(n_maps, -1)  # [maps, starts]
             per_seed.append(b)
             low.append(np.asarray(greedy.in_low_snr[-1]).mean())
@@ -61,37 +63,39 @@ def agent_rows(preset, runs, worlds, n_maps):
 
 
 def summarise_agents(b: np.ndarray, oracle_per_map: np.ndarray, heldout: bool, *, policy: bool = True) -> dict:
-    """b [seeds, maps, starts] m (policy=False: the start geometries, no seeds)."""
+    """b [seeds, maps, starts] m (policy=False: the start geometries, no seeds). ``values``: what
+    mean and std are over (held-out: per map; default map: every episode of every seed)."""
     seed_map = b.mean(-1)  # [seeds, maps]
     seeds = f" and {b.shape[0]} seed{'s' if b.shape[0] > 1 else ''}" if policy else ""
     if heldout:
         per_map = seed_map.mean(0)
-        return dict(mean=float(per_map.mean()), std=float(per_map.std()),
+        return dict(mean=float(per_map.mean()), std=float(per_map.std()), values=per_map.tolist(),
                     std_over=f"{per_map.size} held-out maps (each: mean over {b.shape[2]} starts{seeds})",
                     std_over_episodes=float(b.std()), std_over_seeds=float(seed_map.mean(1).std()),
                     ratio_to_oracle=float((seed_map / oracle_per_map).mean()))
     per_seed = seed_map[:, 0]
-    return dict(mean=float(per_seed.mean()), std=float(b.std()),
+    return dict(mean=float(per_seed.mean()), std=float(b.std()), values=b.ravel().tolist(),
                 std_over=f"{b.shape[2]} evaluation starts" + (f" x {b.shape[0]} seeds (pooled)" if b.shape[0] > 1 else ""),
                 std_over_seeds=float(per_seed.std()), per_seed=per_seed.tolist(),
                 ratio_to_oracle=float(per_seed.mean() / oracle_per_map.mean()))
 
 
-def summarise_static(name: str, res: common.StaticResult, oracle_per_map: np.ndarray, heldout: bool) -> dict:
+def summarise_static(name: str, res: SuiteResult, oracle_per_map: np.ndarray, heldout: bool) -> dict:
+    """One baseline's row; ``values``: what mean and std are over (per map or optimiser key;
+    random placement on the default map: every placement)."""
     bt = res.bound_true.reshape(res.bound_true.shape[0], -1).astype(np.float64)  # [B, S] (S = 1 but random)
     per_world = bt.mean(1)
+    values = bt.ravel() if name == "random placement" and not heldout else per_world
     if name == "random placement":
         what = f"{bt.shape[1]} random placements per map, then {bt.shape[0]} maps" if heldout \
             else f"{bt.size} random placements"
-        std = float(per_world.std()) if heldout else float(bt.std())
     elif name == "circle rule":
         what = f"{bt.shape[0]} held-out maps (ring phase varied)" if heldout else f"{bt.shape[0]} ring phases"
-        std = float(per_world.std())
     else:
         what = f"{bt.shape[0]} held-out maps (one optimiser run each)" if heldout else f"{bt.shape[0]} optimiser keys"
-        std = float(per_world.std())
     ratio = (per_world / oracle_per_map).mean() if heldout else per_world.mean() / oracle_per_map.mean()
-    return dict(mean=float(per_world.mean()), std=std, std_over=what, ratio_to_oracle=float(ratio),
+    return dict(mean=float(per_world.mean()), std=float(values.std()), values=values.tolist(), std_over=what,
+                ratio_to_oracle=float(ratio),
                 bound_empirical_mean=float(res.bound_empirical.mean()),
                 shared_position=float((min_separation(res.stations) < CLUMP_M).mean()),
                 in_low_snr=float(res.in_low_snr.mean()), wall_s=dict(compile=res.compile_s, run=res.run_s))
@@ -114,8 +118,8 @@ def table(title: str, rows: dict) -> str:
 
 
 def plot(path: Path, tables: dict, title: str) -> None:
-    plt = common.plt()
-    fig, axes = plt.subplots(1, len(tables), figsize=(7 * len(tables), 5.5), sharey=True, sharex=True)
+    fig = new_figure(figsize=(7 * len(tables), 5.5))
+    axes = fig.subplots(1, len(tables), sharey=True, sharex=True)
     for ax, (name, rows) in zip(np.atleast_1d(axes), tables.items()):
         labels = list(rows)
         m = np.array([rows[k]["mean"] for k in labels])
@@ -132,38 +136,35 @@ def plot(path: Path, tables: dict, title: str) -> None:
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def main(argv=None) -> dict:
-    p = common.parser(__doc__, runs=True, seeds=True)
-    args = p.parse_args(argv)
-    preset, out, cache = common.setup(args)
-    seeds = tuple(args.seeds) if args.seeds else preset.seeds
+    setup = cli.parse(__doc__, argv, seeds=True)
+    preset, out, seeds = setup.preset, setup.out, setup.seeds
     t0 = time.perf_counter()
-    runs = {v: common.trained_runs(preset, v, seeds if v != "comm_noib" else seeds[:1], runs=Path(args.runs),
-                                   cache=cache) for v in ("comm", "naive", "comm_noib")}
+    runs = {v: setup.trained(v, seeds if v != "comm_noib" else seeds[:1]) for v in ("comm", "naive", "comm_noib")}
     # Message size at the end of training: mean over the last 10% of updates, then over seeds.
     messages = {}
     for v, rs in runs.items():
-        bits = [common.final_mean(r.metrics["message_bits"]) for r in rs]
-        dims = [common.final_mean(r.metrics["message_active_dims"]) for r in rs]
-        ib = [common.final_mean(r.metrics["ib_loss"]) for r in rs]
-        comm = common.VARIANTS[v][0]
-        messages[v] = dict(label=common.VARIANT_LABELS[v], seeds=[r.seed for r in rs], ib_lambda=float(rs[0].hparams.ib_lambda),
+        # (naive agents: the trainer reports 0 bits and 0 active dims, update_step)
+        bits = [final_mean(r.metrics["message_bits"]) for r in rs]
+        dims = [final_mean(r.metrics["message_active_dims"]) for r in rs]
+        ib = [final_mean(r.metrics["ib_loss"]) for r in rs]
+        comm = VARIANTS[v][0]
+        messages[v] = dict(label=VARIANT_LABELS[v], seeds=[r.seed for r in rs], ib_lambda=float(rs[0].hparams.ib_lambda),
                            message_dim=rs[0].config.message_dim,
-                           message_bits=float(np.mean(bits)) if comm else 0.0, message_bits_per_seed=bits if comm else None,
-                           message_active_dims=float(np.mean(dims)) if comm else 0.0,
+                           message_bits=float(np.mean(bits)), message_bits_per_seed=bits if comm else None,
+                           message_active_dims=float(np.mean(dims)),
                            ib_loss_final=float(np.mean(ib)), train_wall_s=[r.train_wall_s for r in rs],
                            note=None if comm else "sends nothing (the encoder's KL is not a message)")
     results, tables = {}, {}
     for world_name, heldout in (("default map", False), ("held-out random maps", True)):
         n_maps = preset.n_static if heldout else 1
         starts = preset.starts_per_map if heldout else preset.train.eval_episodes
-        maps = common.heldout_worlds(preset.n_static) if heldout else common.default_worlds(preset.n_static)
-        episode_worlds = common.repeat_worlds(maps, preset.starts_per_map) if heldout \
-            else common.default_worlds(preset.train.eval_episodes)
-        static = common.static_geometries(preset, maps)
+        maps = heldout_worlds(preset.n_static) if heldout else default_worlds(preset.n_static)
+        episode_worlds = repeat_worlds(maps, preset.starts_per_map) if heldout \
+            else default_worlds(preset.train.eval_episodes)
+        static = run_suite(maps, preset.train.env.n_stations, preset.static, fast_compile=preset.fast_compile)
         oracle_per_map = static[ORACLE].bound_true.astype(np.float64) if heldout \
             else np.array([static[ORACLE].bound_true.min()], np.float64)
         agents, extra = agent_rows(preset, runs, episode_worlds, n_maps)
@@ -176,7 +177,7 @@ def main(argv=None) -> dict:
                        message_active_dims=m["message_active_dims"], wall_s=a["walls"],
                        wall_note=f"train {np.mean([w['train'] for w in a['walls']]):.0f}, "
                                  f"eval {np.mean([w['evaluate'] for w in a['walls']]):.1f}")
-            rows[f"{common.VARIANT_LABELS[v]} ({len(a['seeds'])} seed{'s' if len(a['seeds']) > 1 else ''})"] = row
+            rows[f"{VARIANT_LABELS[v]} ({len(a['seeds'])} seed{'s' if len(a['seeds']) > 1 else ''})"] = row
         for name, res in static.items():
             row = summarise_static(name, res, oracle_per_map, heldout)
             row["wall_note"] = f"{res.run_s:.2f} ({len(res.bound_true)} runs)"
@@ -195,13 +196,13 @@ def main(argv=None) -> dict:
     md += "\n### message size (end of training: mean over the last 10% of updates)\n\n"
     md += "| variant | ib_lambda | seeds | message bits | active dims (of d) | final L_IB |\n| --- | --- | --- | --- | --- | --- |\n"
     for v, m in messages.items():
-        lam = f"{m['ib_lambda']:g}" if common.VARIANTS[v][0] else "- (no message)"
+        lam = f"{m['ib_lambda']:g}" if VARIANTS[v][0] else "- (no message)"
         md += (f"| {m['label']} | {lam} | {m['seeds']} | {m['message_bits']:.3f} | "
                f"{m['message_active_dims']:.1f} (of {m['message_dim']}) | {m['ib_loss_final']:.4f} |\n")
-    result = dict(meta=common.meta(preset, seeds_used=list(seeds)), worlds=results, messages=messages,
+    result = dict(meta=cli.meta(preset, seeds_used=list(seeds)), worlds=results, messages=messages,
                   wall_s=time.perf_counter() - t0)
-    (out / f"{NAME}.md").write_text(md)
-    common.save_json(out / f"{NAME}.json", result)
+    atomic_write_text(out / f"{NAME}.md", md)
+    atomic_write_json(out / f"{NAME}.json", result)
     plot(out / f"{NAME}.png", tables, f"Final error bounds ({preset.name} preset)")
     print(md)
     print(f"wrote {out / (NAME + '.json')}, {NAME}.md and {NAME}.png ({result['wall_s']:.1f} s)")

@@ -1,6 +1,6 @@
 """Paper Fig. 5: learning curves of agents with messages vs naive agents, and the IB loss.
 
-    python experiments/fig5_learning_curves.py --preset {quick,paper} --out DIR [--runs runs] [--seeds 0 1 2 3 4]
+    python -m experiments.fig5_learning_curves --preset {quick,paper} --out DIR [--runs runs] [--seeds 0 1 2 3 4]
 
 paper: reads RUNS/paper_{comm,naive}_s{seed} (``python -m dpdjax.train --preset paper``),
 training any that is missing (resumable). quick: a tiny config, both variants vmapped over
@@ -16,16 +16,15 @@ standard error over seeds.
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
-if __package__ in (None, ""):  # run as a script: make `experiments` importable
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 import numpy as np
 
-from experiments import common
+from dpdjax.plotting import new_figure
+from dpdjax.runio import atomic_write_json
+from experiments import cli, stats
+from experiments.runs import VARIANT_LABELS
 
 NAME = "fig5_learning_curves"
 
@@ -49,8 +48,8 @@ def claim_messages_beat_naive(final_comm: np.ndarray, final_naive: np.ndarray) -
 
 
 def plot(path: Path, x: np.ndarray, series: dict, title: str) -> None:
-    plt = common.plt()
-    fig, axes = plt.subplots(3, 1, figsize=(7, 8.5), sharex=True)
+    fig = new_figure(figsize=(7, 8.5))
+    axes = fig.subplots(3, 1, sharex=True)
     panels = [("episode_return", "average return\n(sum of -log10 B)", False),
               ("final_bound", "final-step bound (m)", True), ("ib_loss", "IB loss $L_{IB}$", False)]
     for ax, (key, label, log) in zip(axes, panels):
@@ -59,7 +58,7 @@ def plot(path: Path, x: np.ndarray, series: dict, title: str) -> None:
                 continue  # naive agents send nothing: their L_IB is identically 0
             c = curves_[key]
             m, s = c.mean(0), c.std(0)
-            ax.plot(x, m, color=f"C{i}", label=f"{common.VARIANT_LABELS[variant]} ({c.shape[0]} seeds)")
+            ax.plot(x, m, color=f"C{i}", label=f"{VARIANT_LABELS[variant]} ({c.shape[0]} seeds)")
             ax.fill_between(x, m - s, m + s, color=f"C{i}", alpha=0.25, lw=0)
             ax.plot(x, c.min(0), "--", color=f"C{i}", lw=0.6)
             ax.plot(x, c.max(0), "--", color=f"C{i}", lw=0.6)
@@ -71,29 +70,26 @@ def plot(path: Path, x: np.ndarray, series: dict, title: str) -> None:
     axes[0].set_title(title)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def main(argv=None) -> dict:
-    p = common.parser(__doc__, runs=True, seeds=True)
-    args = p.parse_args(argv)
-    preset, out, cache = common.setup(args)
-    seeds = tuple(args.seeds) if args.seeds else preset.seeds
+    setup = cli.parse(__doc__, argv, seeds=True)
+    preset, out, seeds = setup.preset, setup.out, setup.seeds
     t0 = time.perf_counter()
-    runs = {v: common.trained_runs(preset, v, seeds, runs=Path(args.runs), cache=cache) for v in ("comm", "naive")}
+    runs = {v: setup.trained(v) for v in ("comm", "naive")}
     keys = ("episode_return", "final_bound", "ib_loss", "message_bits", "message_active_dims")
     series = {v: {k: curves(rs, k) for k in keys} for v, rs in runs.items()}
     n_updates = series["comm"]["episode_return"].shape[1]
     x = np.arange(1, n_updates + 1)
-    final = {v: np.array([common.final_mean(c) for c in s["episode_return"]]) for v, s in series.items()}
+    final = {v: np.array([stats.final_mean(c) for c in s["episode_return"]]) for v, s in series.items()}
     per_variant = {}
     for v, rs in runs.items():
         s = series[v]
         per_variant[v] = dict(
-            label=common.VARIANT_LABELS[v], seeds=[r.seed for r in rs],
-            final_return=dict(common.mean_std(final[v], ddof=1), per_seed=final[v].tolist()),
-            final_bound_m=common.mean_std([common.final_mean(c) for c in s["final_bound"]], ddof=1),
-            final_ib_loss=common.mean_std([common.final_mean(c) for c in s["ib_loss"]], ddof=1),
+            label=VARIANT_LABELS[v], seeds=[r.seed for r in rs],
+            final_return=dict(stats.mean_std(final[v], ddof=1), per_seed=final[v].tolist()),
+            final_bound_m=stats.mean_std([stats.final_mean(c) for c in s["final_bound"]], ddof=1),
+            final_ib_loss=stats.mean_std([stats.final_mean(c) for c in s["ib_loss"]], ddof=1),
             greedy_eval_final_bound_m=[r.summary["final_bound_m"] for r in rs] if all(r.summary and
                                       "final_bound_m" in r.summary for r in rs) else None,
             train_wall_s=[r.train_wall_s for r in rs], sources=[r.source for r in rs],
@@ -103,9 +99,9 @@ def main(argv=None) -> dict:
     k = max(1, n_updates // 10)
     result = dict(
         figure="paper Fig. 5",
-        meta=common.meta(preset, seeds_used=list(seeds)),
+        meta=cli.meta(preset, seeds_used=list(seeds)),
         n_updates=n_updates,
-        final_fraction=0.1,
+        final_fraction=stats.FINAL_FRACTION,
         std_definition="std over seeds (ddof=1 in summaries; the curves' bands use ddof=0)",
         variants=per_variant,
         claim_i=claim_messages_beat_naive(final["comm"], final["naive"]),
@@ -114,7 +110,7 @@ def main(argv=None) -> dict:
     )
     plot(out / f"{NAME}.png", x, series,
          f"Fig. 5 ({preset.name} preset): {len(seeds)} seeds, mean ± std, min/max dashed")
-    common.save_json(out / f"{NAME}.json", result)
+    atomic_write_json(out / f"{NAME}.json", result)
     c = result["claim_i"]
     print(f"final return: messages {per_variant['comm']['final_return']['mean']:.2f} ± "
           f"{per_variant['comm']['final_return']['std']:.2f}, naive {per_variant['naive']['final_return']['mean']:.2f} ± "

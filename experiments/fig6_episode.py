@@ -1,7 +1,7 @@
 """Paper Fig. 6: trained agents executing the task: CRLB and DPD RMSE per step, and the
 agentwise values V_i where agents are in low-SNR regions.
 
-    python experiments/fig6_episode.py --preset {quick,paper} --out DIR [--runs runs] [--seed 0]
+    python -m experiments.fig6_episode --preset {quick,paper} --out DIR [--runs runs] [--seed 0]
 
 The greedy episodes of the agents with messages (paper: RUNS/paper_comm_s{seed}; quick: the
 cached quick training) from the first ``episodes`` fixed evaluation starts on the default map.
@@ -20,12 +20,8 @@ Writes DIR/fig6_episode.png and DIR/fig6_episode.json.
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
-
-if __package__ in (None, ""):  # run as a script: make `experiments` importable
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax
 import jax.numpy as jnp
@@ -33,13 +29,19 @@ import numpy as np
 
 from dpdjax.estimator import squared_errors
 from dpdjax.physics import World
-from experiments import common
+from dpdjax.plotting import new_figure
+from dpdjax.runio import atomic_write_json
+from dpdjax.timing import timed
+from experiments import cli
+from experiments.presets import ExperimentPreset
+from experiments.rollouts import agent_values, default_worlds, evaluate_run
 
 NAME = "fig6_episode"
 FINAL_STEPS = 10
+RMSE_SEED = 28  # noise realisations of the eq. 28 Monte-Carlo RMSE: fold_in(PRNGKey(28), episode)
 
 
-def step_squared_errors(preset: common.Preset, stations: np.ndarray, key) -> tuple:
+def step_squared_errors(preset: ExperimentPreset, stations: np.ndarray, key) -> tuple:
     """||p_hat - p||^2 of n_est DPD estimates at each geometry.  stations [T, L, 2] -> [T, n_est] m^2."""
     world = World.default()
     h = world.half_extent
@@ -50,12 +52,12 @@ def step_squared_errors(preset: common.Preset, stations: np.ndarray, key) -> tup
         return jax.lax.map(lambda a: squared_errors(a[1], world.scenario(a[0]), n, bounds=((-h, h), (-h, h))),
                            (stations, keys))
 
-    return common.timed(("dpd_mse", n), fn, (jnp.asarray(stations), key), fast=preset.fast_compile)
+    return timed(("dpd_mse", n), fn, (jnp.asarray(stations), key), fast=preset.fast_compile)
 
 
 def plot(path: Path, steps, bound_rms, rmse_rms, shown: dict, title: str) -> None:
-    plt = common.plt()
-    fig, axes = plt.subplots(3, 1, figsize=(7.5, 9), sharex=True)
+    fig = new_figure(figsize=(7.5, 9))
+    axes = fig.subplots(3, 1, sharex=True)
     ax = axes[0]
     ax.plot(steps, bound_rms, "-", color="C0", label="CRLB bound $\\sqrt{\\mathrm{tr}\\,CRLB}$")
     ax.plot(steps, rmse_rms, "o", ms=3, color="C3", label="DPD RMSE (eq. 28)")
@@ -77,20 +79,17 @@ def plot(path: Path, steps, bound_rms, rmse_rms, shown: dict, title: str) -> Non
     axes[2].set_xlabel("step")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def main(argv=None) -> dict:
-    p = common.parser(__doc__, runs=True)
-    p.add_argument("--seed", type=int, default=0, help="training seed of the agents with messages")
-    args = p.parse_args(argv)
-    preset, out, cache = common.setup(args)
+    setup = cli.parse(__doc__, argv, seed="training seed of the agents with messages")
+    preset, out = setup.preset, setup.out
     t0 = time.perf_counter()
-    (run,) = common.trained_runs(preset, "comm", [args.seed], runs=Path(args.runs), cache=cache)
+    (run,) = setup.trained("comm")
     n_ep = preset.episodes
-    greedy, _, c_eval, r_eval = common.evaluate_run(preset, run, common.default_worlds(run.config.eval_episodes))
+    greedy, _, c_eval, r_eval = evaluate_run(preset, run, default_worlds(run.config.eval_episodes))
     traj = jax.tree.map(lambda x: x[:, :n_ep], greedy)
-    values = common.agent_values(preset, run, traj)  # [T, E, L]
+    values = agent_values(preset, run, traj)  # [T, E, L]
     stations = np.asarray(traj.stations)  # [T, E, L, 2]
     bounds = np.asarray(traj.bounds, np.float64)  # [T, E]
     low = np.asarray(traj.in_low_snr)  # [T, E, L]
@@ -98,7 +97,7 @@ def main(argv=None) -> dict:
     T = bounds.shape[0]
     mse, c_mse, r_mse = [], 0.0, 0.0
     for e in range(n_ep):
-        key = jax.random.fold_in(jax.random.PRNGKey(common.RMSE_SEED), e)
+        key = jax.random.fold_in(jax.random.PRNGKey(RMSE_SEED), e)
         m, c, r = step_squared_errors(preset, stations[:, e], key)
         mse.append(np.asarray(m, np.float64))
         c_mse, r_mse = c_mse + c, r_mse + r
@@ -119,8 +118,8 @@ def main(argv=None) -> dict:
     window = np.arange(T)[:, None, None] < t_w
     result = dict(
         figure="paper Fig. 6",
-        meta=common.meta(preset, run=run.source, seed=run.seed, n_est=preset.n_est, episodes=n_ep,
-                         rmse_seed=common.RMSE_SEED, estimator="dpdjax.estimator.squared_errors, whole map, "
+        meta=cli.meta(preset, run=run.source, seed=run.seed, n_est=preset.n_est, episodes=n_ep,
+                         rmse_seed=RMSE_SEED, estimator="dpdjax.estimator.squared_errors, whole map, "
                          "100 m grid + 10 Newton steps"),
         steps=steps.tolist(),
         bound_m=bounds.T.tolist(), rmse_m=rmse.T.tolist(),
@@ -151,7 +150,7 @@ def main(argv=None) -> dict:
                  episode=shown_e, central=run.config.env.central)
     plot(out / f"{NAME}.png", steps, bound_rms, rmse_rms, shown,
          f"Fig. 6 ({preset.name}): {n_ep} greedy episodes, RMS over episodes, N_est = {preset.n_est}")
-    common.save_json(out / f"{NAME}.json", result)
+    atomic_write_json(out / f"{NAME}.json", result)
     c = result["claim_ii"]
     print(f"bound {c['bound_first_step_m']:.2f} m -> {c['bound_final_step_m']:.3f} m; "
           f"final RMSE {c['rmse_final_step_m']:.3f} m")

@@ -1,6 +1,6 @@
 """Paper Fig. 7: final geometries of the trained agents vs GA, PSO and the gradient oracle.
 
-    python experiments/fig7_geometry.py --preset {quick,paper} --out DIR [--runs runs] [--seed 0]
+    python -m experiments.fig7_geometry --preset {quick,paper} --out DIR [--runs runs] [--seed 0]
 
 On the default map: the greedy episodes of the agents with messages and of the naive agents
 (paper: RUNS/paper_{comm,naive}_s{seed}) from the fixed evaluation starts; GA and PSO (evosax)
@@ -18,23 +18,23 @@ geometries) and DIR/fig7_geometry.json.
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
-
-if __package__ in (None, ""):  # run as a script: make `experiments` importable
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np
 
 from dpdjax.baselines import bound_of
+from dpdjax.baselines.suite import METHODS, SuiteResult, run_suite
 from dpdjax.physics import World
-from dpdjax.plotting import plot_map
-from experiments import common
+from dpdjax.plotting import new_figure, plot_map
+from dpdjax.runio import atomic_write_json
+from experiments import cli
+from experiments.rollouts import default_worlds, evaluate_run
+from experiments.runs import VARIANT_LABELS
+from experiments.stats import mean_std
 
 NAME = "fig7_geometry"
-BASELINES = ("gradient (true world, oracle)", "gradient (empirical)", "GA (empirical)", "PSO (empirical)",
-             "circle rule")
+BASELINES = tuple(m for m in METHODS if m != "random placement")
 PLOTTED = ("gradient (true world, oracle)", "GA (empirical)", "PSO (empirical)")
 
 
@@ -47,50 +47,48 @@ def agent_summary(traj, world: World) -> dict:
                 bound_empirical_m=float(bound_of(world.empirical(), st[0])),
                 stations_in_low_snr=int(low[0].sum()), in_low_snr=low[0],
                 noise_rise_db=np.asarray(world.noise_db(st[0]), np.float64).round(2),
-                over_episodes=dict(n=int(b.size), bound_true_m=common.mean_std(b),
+                over_episodes=dict(n=int(b.size), bound_true_m=mean_std(b),
                                    stations_in_low_snr_mean=float(low.sum(-1).mean()),
                                    episodes_with_a_station_in_low_snr=float(low.any(-1).mean())))
 
 
-def static_summary(res: common.StaticResult, world: World) -> dict:
+def static_summary(res: SuiteResult, world: World) -> dict:
     low = res.in_low_snr
     return dict(stations_m=res.stations[0].astype(np.float64).round(1), bound_true_m=float(res.bound_true[0]),
                 bound_empirical_m=float(res.bound_empirical[0]), stations_in_low_snr=int(low[0].sum()),
                 in_low_snr=low[0], noise_rise_db=np.asarray(world.noise_db(res.stations[0]), np.float64).round(2),
-                over_keys=dict(n=int(res.bound_true.size), bound_true_m=common.mean_std(res.bound_true),
-                               bound_empirical_m=common.mean_std(res.bound_empirical),
+                over_keys=dict(n=int(res.bound_true.size), bound_true_m=mean_std(res.bound_true),
+                               bound_empirical_m=mean_std(res.bound_empirical),
                                stations_in_low_snr_mean=float(low.sum(-1).mean()),
                                runs_with_a_station_in_low_snr=float(low.any(-1).mean())),
                 wall_s=dict(compile=res.compile_s, run=res.run_s))
 
 
 def plot(path: Path, world: World, paths: dict, geometries: dict, title: str) -> None:
-    plt = common.plt()
-    fig, axes = plt.subplots(1, 2, figsize=(14, 6))
+    fig = new_figure(figsize=(14, 6))
+    axes = fig.subplots(1, 2)
     plot_map(axes[0], world, trajectories=paths, title="trained agents, episode 0 (paths and final positions)")
     im = plot_map(axes[1], world, geometries=geometries, title="final geometries (scored on the true world)")
     fig.colorbar(im, ax=axes, label="noise rise (dB)", shrink=0.8)
     fig.suptitle(title)
     fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
 
 
 def main(argv=None) -> dict:
-    p = common.parser(__doc__, runs=True)
-    p.add_argument("--seed", type=int, default=0, help="training seed of both variants")
-    args = p.parse_args(argv)
-    preset, out, cache = common.setup(args)
+    setup = cli.parse(__doc__, argv, seed="training seed of both variants")
+    preset, out, (seed,) = setup.preset, setup.out, setup.seeds
     t0 = time.perf_counter()
     world = World.default()
     methods, paths = {}, {}
     for variant in ("comm", "naive"):
-        (run,) = common.trained_runs(preset, variant, [args.seed], runs=Path(args.runs), cache=cache)
-        greedy, _, c_s, r_s = common.evaluate_run(preset, run, common.default_worlds(run.config.eval_episodes))
-        label = common.VARIANT_LABELS[variant]
+        (run,) = setup.trained(variant)
+        greedy, _, c_s, r_s = evaluate_run(preset, run, default_worlds(run.config.eval_episodes))
+        label = VARIANT_LABELS[variant]
         methods[label] = dict(agent_summary(greedy, world), source=run.source,
                               wall_s=dict(evaluate_compile=c_s, evaluate=r_s))
         paths[label] = np.asarray(greedy.stations[:, 0])
-    static = common.static_geometries(preset, common.default_worlds(preset.n_static), BASELINES)
+    static = run_suite(default_worlds(preset.n_static), preset.train.env.n_stations, preset.static, BASELINES,
+                       fast_compile=preset.fast_compile)
     for name, res in static.items():
         methods[name] = static_summary(res, world)
     oracle = methods["gradient (true world, oracle)"]["over_keys"]["bound_true_m"]["min"]
@@ -100,15 +98,15 @@ def main(argv=None) -> dict:
                         mean_stations_in_low_snr=(m.get("over_episodes") or m.get("over_keys"))["stations_in_low_snr_mean"],
                         mean_bound_true_m=(m.get("over_episodes") or m.get("over_keys"))["bound_true_m"]["mean"])
              for name, m in methods.items()}
-    result = dict(figure="paper Fig. 7", meta=common.meta(preset, seed=args.seed, n_static=preset.n_static,
-                                                          low_snr_threshold_db=3.0),
+    result = dict(figure="paper Fig. 7", meta=cli.meta(preset, seed=seed, n_static=preset.n_static,
+                                                       low_snr_threshold_db=3.0),
                   oracle_bound_m=oracle, methods=methods, claim_iii=claim, wall_s=time.perf_counter() - t0)
     geoms = {name: methods[name]["stations_m"] for name in ("agents with messages", "naive agents") + PLOTTED}
     short = dict(zip(geoms, ("messages", "naive", "oracle", "GA", "PSO")))
     plot(out / f"{NAME}.png", world, paths, geoms,
-         f"Fig. 7 ({preset.name} preset, seed {args.seed}), true-world bounds: "
+         f"Fig. 7 ({preset.name} preset, seed {seed}), true-world bounds: "
          + ", ".join(f"{short[k]} {methods[k]['bound_true_m']:.2f} m" for k in geoms))
-    common.save_json(out / f"{NAME}.json", result)
+    atomic_write_json(out / f"{NAME}.json", result)
     print(f"{'method':32s} {'bound (m)':>10s} {'in low-SNR':>10s} {'mean bound (m)':>15s} {'mean in low-SNR':>16s}")
     for name, c in claim.items():
         print(f"{name:32s} {c['bound_true_m']:10.3f} {c['stations_in_low_snr']:10d} {c['mean_bound_true_m']:15.3f} "

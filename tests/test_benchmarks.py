@@ -10,17 +10,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks import numpy_reference as ref
+from benchmarks.run import QUICK, expected_rows
 from conftest import random_scene
+from dpdjax.crlb import crlb, error_bound
+from dpdjax.estimator import dpd_cost
+from dpdjax.physics import World, mean_signal, synthesize
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-if ROOT not in sys.path:  # benchmarks/ is not part of the installed package
-    sys.path.insert(0, ROOT)
-
-from benchmarks import numpy_reference as ref  # noqa: E402
-from benchmarks.run import QUICK, expected_rows  # noqa: E402
-from dpdjax.crlb import crlb, error_bound  # noqa: E402
-from dpdjax.estimator import dpd_cost  # noqa: E402
-from dpdjax.physics import World, mean_signal, synthesize  # noqa: E402
 
 
 # One shape for the random scenes (the CRLB benchmark's): each new shape costs compiles.
@@ -83,13 +80,26 @@ def test_quick_benchmark_run_writes_the_rows(tmp_path):
     result = json.loads(out.read_text())
     for key in ("cpu", "cores", "jax", "device", "date", "loadavg_start", "loadavg_end"):
         assert key in result["machine"], key
+    rows = {r["name"]: r for r in result["rows"]}
     assert [r["name"] for r in result["rows"]] == expected_rows(QUICK, groups)
     for r in result["rows"]:
         assert math.isfinite(r["dpdjax"]) and r["dpdjax"] > 0, r
-        if r["name"] != "train_compile":  # the one row without a baseline
-            assert math.isfinite(r["baseline"]) and r["baseline"] > 0, r
-            assert math.isfinite(r["ratio"]) and r["ratio"] > 0, r
-        if r["target_kind"] is not None:
-            assert isinstance(r["met"], bool), r
-    dpd = next(r for r in result["rows"] if r["name"] == "dpd_estimate")["extra"]
-    assert dpd["max_estimate_diff_same_subset_m"] < 1.0  # equal accuracy: the same estimates
+        assert math.isfinite(r["baseline"]) and r["baseline"] > 0, r  # every row of these groups has one
+        np.testing.assert_allclose(r["ratio"], r["dpdjax"] / r["baseline"], rtol=1e-12, err_msg=r["name"])
+        want = {"ratio": r["ratio"], "absolute": r["dpdjax"], None: None}[r["target_kind"]]
+        assert r["met"] == (None if want is None else want >= r["target_value"]), r
+    # Each throughput is the work done over the best time it reports.
+    e = rows["crlb_error_bound"]["extra"]
+    np.testing.assert_allclose(rows["crlb_error_bound"]["dpdjax"], e["geometries"] / e["seconds"], rtol=1e-12)
+    np.testing.assert_allclose(rows["crlb_error_bound"]["baseline"], 1 / e["numpy_s_per_geometry"], rtol=1e-12)
+    e = rows["dpd_estimate"]["extra"]
+    np.testing.assert_allclose(rows["dpd_estimate"]["dpdjax"], e["realisations"] / e["seconds"], rtol=1e-12)
+    for n in QUICK.env_n_envs:
+        r = rows[f"env_steps_{n}"]
+        np.testing.assert_allclose(r["dpdjax"], n * r["extra"]["steps"] / r["extra"]["seconds"], rtol=1e-12)
+        np.testing.assert_allclose(r["baseline"], r["extra"]["baseline"]["env_steps_per_s"], rtol=1e-12)
+    # float32 dpdjax against the float64 references
+    assert rows["crlb_error_bound"]["extra"]["max_rel_diff_vs_numpy"] < 1e-4
+    assert rows["crlb_gradient"]["extra"]["max_rel_diff_vs_numpy"] < 1e-2
+    assert rows["dpd_cost"]["extra"]["max_rel_diff_vs_numpy"] < 1e-4
+    assert e["max_estimate_diff_same_subset_m"] < 1.0  # equal accuracy: the same estimates
