@@ -33,6 +33,7 @@ from typing import Dict, List
 import jax
 import jax.numpy as jnp
 
+from dpdjax.cliutil import OneLineParser, ranged, run_command
 from dpdjax.config import PRESETS
 from dpdjax.crlb import error_bound
 from dpdjax.env import EnvConfig, LocationEnv, random_rollout
@@ -160,10 +161,10 @@ def print_profile(title: str, rows: List[Dict], per_step: bool) -> None:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--n-envs", type=int, default=1024)
+    p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--n-envs", type=ranged(int, 1), default=1024)
     p.add_argument("--preset", choices=sorted(PRESETS), default="paper")
-    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--repeats", type=ranged(int, 1), default=5)
     p.add_argument("--quick", action="store_true", help="64 episodes and the test preset")
     p.add_argument("--out", default=DEFAULT_OUT)
     a = p.parse_args(argv)
@@ -185,4 +186,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command(main))

@@ -10,6 +10,7 @@ which consumes the observations so that XLA cannot drop them as dead code.
 from __future__ import annotations
 
 import argparse
+import sys
 import functools
 import json
 import time
@@ -18,6 +19,7 @@ import jax
 
 from dpdjax.env import EnvConfig, LocationEnv, random_rollout
 from dpdjax.timing import best_of
+from dpdjax.cliutil import OneLineParser, ranged, run_command
 
 
 def rollout_program(n_envs: int, steps: int):
@@ -38,9 +40,9 @@ def measure(n_envs: int, steps: int = 100, repeats: int = 3) -> dict:
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--n-envs", type=int, nargs="+", default=[1024, 4096])
-    p.add_argument("--steps", type=int, default=100)
+    p = OneLineParser(description=__doc__)
+    p.add_argument("--n-envs", type=ranged(int, 1), nargs="+", default=[1024, 4096])
+    p.add_argument("--steps", type=ranged(int, 1), default=100)
     a = p.parse_args()
     rows = [measure(n, a.steps) for n in a.n_envs]
     for r in rows:
@@ -50,4 +52,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_command(main))

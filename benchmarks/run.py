@@ -58,6 +58,7 @@ from dpdjax.physics import World, synthesize
 from dpdjax.runio import atomic_write_json
 from dpdjax.timing import best_of
 from dpdjax.train import init_runner, make_chunk, make_components
+from dpdjax.cliutil import OneLineParser, ranged, run_command
 
 GROUPS = ("crlb", "dpd", "env", "train")
 DEFAULT_OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results.json")
@@ -558,7 +559,7 @@ def print_table(result: Dict) -> None:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="tiny sizes: checks that every row runs (compile-bound)")
     p.add_argument("--only", choices=GROUPS, nargs="+", help="run only these groups")
     p.add_argument("--out", default=DEFAULT_OUT, help="JSON output path (default benchmarks/results.json)")
@@ -586,4 +587,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command(main))

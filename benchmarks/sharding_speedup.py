@@ -19,6 +19,7 @@ import sys
 import time
 
 from dpdjax.runio import atomic_write_json
+from dpdjax.cliutil import OneLineParser, ranged, run_command
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # The child measures with benchmarks.train_throughput (run from the repository root).
@@ -37,9 +38,9 @@ def measure(n_devices: int, updates: int, preset: str = "paper") -> dict:
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--devices", type=int, nargs="+", default=[1, 2])
-    p.add_argument("--updates", type=int, default=2)
+    p = OneLineParser(description=__doc__)
+    p.add_argument("--devices", type=ranged(int, 1), nargs="+", default=[1, 2])
+    p.add_argument("--updates", type=ranged(int, 1), default=2)
     p.add_argument("--preset", default="paper", help="training preset (dpdjax.config.PRESETS)")
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     a = p.parse_args()
@@ -57,4 +58,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_command(main))

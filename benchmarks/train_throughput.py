@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import json
 import time
 
@@ -18,6 +19,7 @@ from dpdjax.config import PRESETS
 from dpdjax.sharding import episode_mesh, replicate
 from dpdjax.timing import best_of
 from dpdjax.train import init_runner, make_chunk, make_components
+from dpdjax.cliutil import OneLineParser, ranged, run_command
 
 
 def measure(preset: str = "paper", updates: int = 5, n_devices: int = 1) -> dict:
@@ -37,9 +39,9 @@ def measure(preset: str = "paper", updates: int = 5, n_devices: int = 1) -> dict
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__)
+    p = OneLineParser(description=__doc__)
     p.add_argument("--preset", choices=sorted(PRESETS), default="paper")
-    p.add_argument("--updates", type=int, default=5)
+    p.add_argument("--updates", type=ranged(int, 1), default=5)
     a = p.parse_args()
     r = measure(a.preset, a.updates)
     print(f"{r['preset']}: {r['env_steps_per_s']:,.0f} env-steps/s (rollout + update), "
@@ -48,4 +50,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_command(main))

@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import dataclasses
 import io
@@ -20,7 +21,7 @@ from typing import Dict, Iterator, Optional, Tuple
 import tyro
 
 from dpdjax.errors import Interrupted, UsageError
-from dpdjax.signals import exit_status, signal_name
+from dpdjax.signals import exit_status, interruptible, signal_name
 
 Range = Tuple[Optional[float], Optional[float]]  # inclusive bounds; None: unbounded
 INT32_SEED: Range = (0, 2 ** 32 - 1)  # PRNG seeds: unsigned 32-bit
@@ -58,6 +59,44 @@ def one_line(panel: str) -> str:
         lines = [lines[0] + ":"] + lines[1:]
     msg = " ".join(lines)
     return re.sub(r"\s+", " ", msg).strip() or "invalid command line"
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An argparse parser whose errors are one line, ``error: argument --flag: ...``, exit 2
+    (for the experiment and benchmark commands; the dpdjax commands use :func:`parse`)."""
+
+    def error(self, message):
+        print(f"error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def ranged(kind: type, lo: Optional[float] = None, hi: Optional[float] = None):
+    """An argparse ``type=`` converter for ``kind`` (int or float) within inclusive [lo, hi]:
+    a value outside is a one-line error naming the flag before any work starts."""
+    what = "an integer" if kind is int else "a number"
+    span = (f" in [{lo}, {hi}]" if lo is not None and hi is not None else
+            f" >= {lo}" if lo is not None else f" <= {hi}" if hi is not None else "")
+
+    def convert(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {what}{span}, got {text!r}") from None
+        if v != v or (lo is not None and v < lo) or (hi is not None and v > hi):
+            raise argparse.ArgumentTypeError(f"must be {what}{span}, got {v!r}")
+        return v
+
+    convert.__name__ = kind.__name__
+    return convert
+
+
+def run_command(main, argv=None) -> int:
+    """Run an experiment or benchmark ``main(argv)`` as a command: a signal stops it with one
+    line and status 128 + signum, a bad input with ``error: ...`` and status 2."""
+    with interruptible(), one_line_errors() as status:
+        code = main() if argv is None else main(argv)
+        status.code = code if isinstance(code, int) else 0
+    return status.code
 
 
 def flag_name(field: str) -> str:

@@ -10,6 +10,7 @@ from typing import List, NamedTuple, Optional, Sequence, Tuple
 import jax
 
 from dpdjax.baselines.suite import SUITE_SEED
+from dpdjax.cliutil import INT32_SEED, OneLineParser, ranged
 from dpdjax.config import config_to_dict
 from dpdjax.evaluation import HELDOUT_MAP_SEED
 from dpdjax.runio import jsonable
@@ -36,16 +37,16 @@ class Setup(NamedTuple):
 def parse(description: str, argv=None, *, seeds: bool = False, seed: Optional[str] = None) -> Setup:
     """Parse an experiment's command line: ``--preset``, ``--out``, ``--cache``, ``--runs``, and
     ``--seeds`` (``seeds``) or ``--seed`` (``seed``: its help text); create the directories."""
-    p = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=sorted(EXPERIMENT_PRESETS), default="paper")
     p.add_argument("--out", required=True, help="output directory (created)")
     p.add_argument("--cache", default=None,
                    help="cache of trained runs (default OUT/cache); experiments may share one")
     p.add_argument("--runs", default="runs", help="paper preset: directory of the CLI training runs")
     if seeds:
-        p.add_argument("--seeds", type=int, nargs="+", default=None, help="training seeds (default: the preset's)")
+        p.add_argument("--seeds", type=ranged(int, *INT32_SEED), nargs="+", default=None, help="training seeds (default: the preset's)")
     if seed is not None:
-        p.add_argument("--seed", type=int, default=0, help=seed)
+        p.add_argument("--seed", type=ranged(int, *INT32_SEED), default=0, help=seed)
     args = p.parse_args(argv)
     preset = EXPERIMENT_PRESETS[args.preset]
     out = Path(args.out)

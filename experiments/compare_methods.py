@@ -21,6 +21,8 @@ Writes DIR/compare_methods.json, DIR/compare_methods.md (the tables) and DIR/com
 
 from __future__ import annotations
 
+import sys
+
 import time
 from pathlib import Path
 
@@ -30,6 +32,7 @@ from dpdjax.baselines.suite import SuiteResult, run_suite
 from dpdjax.evaluation import CLUMP_M, heldout_worlds, min_separation, repeat_worlds
 from dpdjax.plotting import new_figure
 from dpdjax.runio import atomic_write_json, atomic_write_text
+from dpdjax.cliutil import run_command
 from experiments import cli
 from experiments.rollouts import default_worlds, evaluate_run
 from experiments.runs import VARIANT_LABELS, VARIANTS
@@ -210,4 +213,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_command(main))

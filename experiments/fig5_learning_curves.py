@@ -16,6 +16,8 @@ standard error over seeds.
 
 from __future__ import annotations
 
+import sys
+
 import time
 from pathlib import Path
 
@@ -23,6 +25,7 @@ import numpy as np
 
 from dpdjax.plotting import new_figure
 from dpdjax.runio import atomic_write_json
+from dpdjax.cliutil import run_command
 from experiments import cli, stats
 from experiments.runs import VARIANT_LABELS
 
@@ -123,4 +126,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_command(main))

@@ -20,6 +20,8 @@ Writes DIR/fig6_episode.png and DIR/fig6_episode.json.
 
 from __future__ import annotations
 
+import sys
+
 import time
 from pathlib import Path
 
@@ -32,6 +34,7 @@ from dpdjax.physics import World
 from dpdjax.plotting import new_figure
 from dpdjax.runio import atomic_write_json
 from dpdjax.timing import timed
+from dpdjax.cliutil import run_command
 from experiments import cli
 from experiments.presets import ExperimentPreset
 from experiments.rollouts import agent_values, default_worlds, evaluate_run
@@ -162,4 +165,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_command(main))

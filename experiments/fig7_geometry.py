@@ -18,6 +18,8 @@ geometries) and DIR/fig7_geometry.json.
 
 from __future__ import annotations
 
+import sys
+
 import time
 from pathlib import Path
 
@@ -28,6 +30,7 @@ from dpdjax.baselines.suite import METHODS, SuiteResult, run_suite
 from dpdjax.physics import World
 from dpdjax.plotting import new_figure, plot_map
 from dpdjax.runio import atomic_write_json
+from dpdjax.cliutil import run_command
 from experiments import cli
 from experiments.rollouts import default_worlds, evaluate_run
 from experiments.runs import VARIANT_LABELS
@@ -116,4 +119,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_command(main))

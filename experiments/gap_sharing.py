@@ -16,6 +16,7 @@ Writes DIR/gap_sharing.json and DIR/gap_sharing.md (one row per run).
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -23,6 +24,7 @@ import numpy as np
 
 from dpdjax.evaluation import CLUMP_M, evaluate, min_separation
 from dpdjax.runio import atomic_write_json, atomic_write_text, read_run
+from dpdjax.cliutil import OneLineParser, ranged, run_command
 
 NAME = "gap_sharing"
 
@@ -54,7 +56,7 @@ def markdown(rows) -> str:
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True, help="output directory (created)")
     p.add_argument("runs", nargs="+", help="training run directories")
     args = p.parse_args(argv)
@@ -72,4 +74,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_command(main))

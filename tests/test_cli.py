@@ -157,3 +157,51 @@ def test_python_m_entry_points_keep_working():
     for module, flag in (("dpdjax.train", "--no-comm"), ("dpdjax.baselines", "--stations")):
         p = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=120)
         assert p.returncode == 0 and flag in p.stdout, (module, p.stderr[-2000:])
+
+
+# experiment and benchmark commands (argparse): module, flag, a value out of range, flags every call needs
+SCRIPT_FLAGS = [
+    ("experiments.fig5_learning_curves", "--seeds", "-1", ["--preset", "quick"]),
+    ("experiments.compare_methods", "--seeds", "4294967296", ["--preset", "quick"]),
+    ("experiments.fig6_episode", "--seed", "-3", ["--preset", "quick"]),
+    ("experiments.fig7_geometry", "--seed", "99999999999999999999", ["--preset", "quick"]),
+    ("benchmarks.breakdown", "--n-envs", "0", []),
+    ("benchmarks.breakdown", "--repeats", "-1", []),
+    ("benchmarks.env_throughput", "--n-envs", "0", []),
+    ("benchmarks.env_throughput", "--steps", "0", []),
+    ("benchmarks.sharding_speedup", "--devices", "0", []),
+    ("benchmarks.sharding_speedup", "--updates", "0", []),
+    ("benchmarks.train_throughput", "--updates", "0", []),
+]
+
+
+@pytest.mark.parametrize("module, flag, value, base", SCRIPT_FLAGS)
+def test_experiment_and_benchmark_flags_are_range_checked(module, flag, value, base, tmp_path, capsys, monkeypatch):
+    import importlib
+    out = tmp_path / "out"
+    argv = base + (["--out", str(out)] if module.startswith("experiments") else []) + [flag, value]
+    monkeypatch.setattr(sys, "argv", [module] + argv)  # benchmark mains read sys.argv
+    main = importlib.import_module(module).main
+    with pytest.raises(SystemExit) as e:
+        main(argv) if module.startswith("experiments") else main()
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"error: argument {flag}") and "must be an integer" in err and "\n" not in err, err
+    assert not out.exists()
+
+
+def test_no_unchecked_numeric_flag_in_scripts():
+    """Every integer or float flag of the experiment and benchmark commands goes through
+    cliutil.ranged (so the walk above cannot miss a new one silently)."""
+    root = PACKAGE.parent
+    for path in list((root / "experiments").glob("*.py")) + list((root / "benchmarks").glob("*.py")):
+        text = path.read_text()
+        assert "type=int" not in text and "type=float" not in text, path.name
+    listed = {(m, f) for m, f, _, _ in SCRIPT_FLAGS}
+    for path in list((root / "experiments").glob("*.py")) + list((root / "benchmarks").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call) and getattr(node.func, "attr", "") == "add_argument":
+                kinds = [k for k in node.keywords if k.arg == "type" and "ranged" in ast.unparse(k.value)]
+                if kinds and path.stem != "cli":
+                    flag = node.args[0].value
+                    assert (f"{path.parent.name}.{path.stem}", flag) in listed, (path.name, flag)
