@@ -1,25 +1,26 @@
 """Training throughput of the paper preset: env-steps per second of the full update
 (rollout plus the VDN/IB actor-critic update), and the trainer's compile time.
 
-    python -m benchmarks.train_throughput [--preset paper] [--updates 5]
+    python -m benchmarks.train_throughput [--preset paper] [--updates 5] [--report-overhead]
 
 :func:`measure` also serves ``benchmarks.sharding_speedup`` (episodes split over devices).
+``--report-overhead`` times the chunk with and without the per-update host callback that moves
+the progress bar (:func:`progress_overhead`), alternating the two in one process.
 """
 
 from __future__ import annotations
 
-import argparse
-import sys
 import json
+import sys
 import time
 
 import jax
 
+from dpdjax.cliutil import OneLineParser, ranged, run_command
 from dpdjax.config import PRESETS
 from dpdjax.sharding import episode_mesh, replicate
 from dpdjax.timing import best_of
 from dpdjax.train import init_runner, make_chunk, make_components
-from dpdjax.cliutil import OneLineParser, ranged, run_command
 
 
 def measure(preset: str = "paper", updates: int = 5, n_devices: int = 1) -> dict:
@@ -38,11 +39,37 @@ def measure(preset: str = "paper", updates: int = 5, n_devices: int = 1) -> dict
                 device=str(jax.devices()[0]))
 
 
+def progress_overhead(preset: str = "paper", updates: int = 5, rounds: int = 4) -> dict:
+    """Seconds of a compiled chunk without and with the per-update ``report`` callback (a no-op
+    on the host), alternated ``rounds`` times in this process; the best of each and their ratio."""
+    config, hp = PRESETS[preset].config, PRESETS[preset].hparams
+    runner = init_runner(make_components(config), jax.random.PRNGKey(0), hp)
+    calls = []
+    plain = make_chunk(config, updates).lower(runner, hp).compile()
+    reported = make_chunk(config, updates, report=lambda *a: calls.append(1)).lower(runner, hp).compile()
+    best = {"plain": float("inf"), "report": float("inf")}
+    for _ in range(rounds):
+        for name, fn in (("plain", plain), ("report", reported)):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(runner, hp))
+            jax.effects_barrier()
+            best[name] = min(best[name], time.perf_counter() - t0)
+    return dict(preset=preset, updates=updates, rounds=rounds, plain_s=best["plain"], report_s=best["report"],
+                ratio=best["report"] / best["plain"], callbacks=len(calls), device=str(jax.devices()[0]))
+
+
 def main():
     p = OneLineParser(description=__doc__)
     p.add_argument("--preset", choices=sorted(PRESETS), default="paper")
     p.add_argument("--updates", type=ranged(int, 1), default=5)
+    p.add_argument("--report-overhead", action="store_true", help="time the per-update progress callback")
     a = p.parse_args()
+    if a.report_overhead:
+        r = progress_overhead(a.preset, a.updates)
+        print(f"{r['preset']}: chunk of {r['updates']} updates {r['plain_s']:.2f} s without, {r['report_s']:.2f} s "
+              f"with the per-update callback (ratio {r['ratio']:.3f}, {r['callbacks']} callbacks)")
+        print(json.dumps(r))
+        return
     r = measure(a.preset, a.updates)
     print(f"{r['preset']}: {r['env_steps_per_s']:,.0f} env-steps/s (rollout + update), "
           f"{r['updates']} updates in {r['seconds']:.1f} s, compile {r['compile_s']:.1f} s")

@@ -1,10 +1,16 @@
 """dpdjax: a differentiable JAX simulator of direct position determination (DPD) and a jitted
 multi-agent RL trainer that learns station geometry (Li et al. 2021, corrected and extended).
 
-Public API:
+Public API (re-exported here):
   physics:   Scenario, World, make_scenario, mean_signal, synthesize
   estimator: dpd_cost, estimate, rmse
   crlb:      crlb (eq. 15), crlb_fim (Slepian-Bangs), fisher_information (closed form), error_bound
+
+Above the physics, one concept per module: env (the multi-agent environment), baselines
+(geometry optimisers), agents (networks, mixer, message, losses), config (TrainConfig, HParams,
+PRESETS), train (rollout, losses, updates), evaluation, runio (run directories), training_run
+(one checkpointed run), cli (the dpdjax command), integrations (JaxMARL, PettingZoo). The
+design and its equations: docs/design.md.
 """
 
 from dpdjax.crlb import crlb, crlb_closed_form, crlb_fim, error_bound, fisher_information

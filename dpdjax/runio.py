@@ -213,6 +213,7 @@ def read_run(directory, step: Optional[int] = None) -> Run:
         if step not in manager.all_steps():
             raise UsageError(f"step: no checkpoint {step} in {directory} (have {sorted(manager.all_steps())})")
         runner = manager.restore(step, args=ocp.args.StandardRestore(abstract))
+    runner = jax.device_get(runner)  # host arrays: evaluate() then reuses the program a training run compiled
     rows = read_metrics(os.path.join(directory, METRICS_FILE), step)
     summary_path = Path(directory) / SUMMARY_FILE
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else None

@@ -22,8 +22,8 @@ from dpdjax.errors import Interrupted, UsageError
 from dpdjax.evaluation import evaluate, summarize
 from dpdjax.plotting import plot_learning_curve
 from dpdjax.runio import (CHECKPOINTS, CONFIG_FILE, METRICS_FILE, SUMMARY_FILE, atomic_write_json, checkpoint_manager,
-                          normalize_run_config, params_digest, read_metrics, read_run_config, restore_latest, run_config, save_checkpoint,
-                          write_metrics)
+                          normalize_run_config, params_digest, read_metrics, read_run_config, restore_latest,
+                          run_config, save_checkpoint, write_metrics)
 from dpdjax.sharding import episode_mesh, replicate, to_host
 from dpdjax.signals import Guard
 from dpdjax.train import init_runner, make_chunk, make_components
