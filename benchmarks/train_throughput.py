@@ -39,7 +39,7 @@ def measure(preset: str = "paper", updates: int = 5, n_devices: int = 1) -> dict
                 device=str(jax.devices()[0]))
 
 
-def progress_overhead(preset: str = "paper", updates: int = 5, rounds: int = 4) -> dict:
+def progress_overhead(preset: str = "paper", updates: int = 5, rounds: int = 8) -> dict:
     """Seconds of a compiled chunk without and with the per-update ``report`` callback (a no-op
     on the host), alternated ``rounds`` times in this process; the best of each and their ratio."""
     config, hp = PRESETS[preset].config, PRESETS[preset].hparams
