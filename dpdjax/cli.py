@@ -21,7 +21,7 @@ from typing import Literal, Optional
 import jax
 
 from dpdjax.baselines.command import main as baselines_main
-from dpdjax.cliutil import INT32_SEED, check_ranges, one_line_errors, parse
+from dpdjax.cliutil import INT32_SEED, check_ranges, one_line_errors, parse_flags
 from dpdjax.config import PRESETS, HParams, TrainConfig, get_preset
 from dpdjax.evaluation import evaluate_run_dir
 from dpdjax.signals import exit_status, interruptible, signal_name
@@ -95,10 +95,9 @@ def run(args: Args, *, config: TrainConfig | None = None, hparams: HParams | Non
 
 def train_main(argv=None) -> int:
     """``python -m dpdjax.train``: returns the exit status."""
-    try:
-        args = parse(Args, argv)
-    except SystemExit as e:
-        return int(e.code) if isinstance(e.code, int) else 2
+    args, status = parse_flags(Args, argv)
+    if args is None:
+        return status
     with interruptible() as guard, one_line_errors() as status:
         try:
             summary = run(args, guard=guard)
@@ -138,10 +137,9 @@ EVALUATE_RANGES = {"step": (1, None), "episodes": (1, None)}
 def evaluate_main(argv=None) -> int:
     """``dpdjax evaluate``: writes OUT/evaluation.json (fields final_bound_m, random_bound_m,
     initial_bound_m, ..., n_episodes) and OUT/evaluation.png (map, trajectories)."""
-    try:
-        args = parse(EvaluateArgs, argv)
-    except SystemExit as e:
-        return int(e.code) if isinstance(e.code, int) else 2
+    args, status = parse_flags(EvaluateArgs, argv)
+    if args is None:
+        return status
     with interruptible(), one_line_errors() as status:
         check_ranges(args, EVALUATE_RANGES)
         result = evaluate_run_dir(args.run, args.out, step=args.step, episodes=args.episodes)

@@ -47,6 +47,15 @@ def parse(cls, argv=None):
         raise SystemExit(2) from None
 
 
+def parse_flags(cls, argv=None):
+    """:func:`parse` for a command's main: (args, None), or (None, exit status) after an error
+    or ``--help``."""
+    try:
+        return parse(cls, argv), None
+    except SystemExit as e:
+        return None, int(e.code) if isinstance(e.code, int) else 2
+
+
 def one_line(panel: str) -> str:
     """Condense tyro's boxed error message into one line."""
     text = panel.split("For full helptext")[0].split("Argument helptext")[0]

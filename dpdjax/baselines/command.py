@@ -23,7 +23,7 @@ from dpdjax.baselines.common import bound_of, feasible_positions
 from dpdjax.baselines.evolution import optimize_ga, optimize_pso
 from dpdjax.baselines.gradient import optimize_geometry
 from dpdjax.baselines.static import circle_geometry, random_geometry
-from dpdjax.cliutil import INT32_SEED, check_ranges, one_line_errors, parse
+from dpdjax.cliutil import INT32_SEED, check_ranges, one_line_errors, parse_flags
 from dpdjax.physics import World
 from dpdjax.plotting import save_map
 from dpdjax.runio import atomic_write_json
@@ -95,10 +95,9 @@ def run(args: Args) -> dict:
 
 def main(argv=None) -> int:
     """``python -m dpdjax.baselines``: returns the exit status."""
-    try:
-        args = parse(Args, argv)
-    except SystemExit as e:
-        return int(e.code) if isinstance(e.code, int) else 2
+    args, status = parse_flags(Args, argv)
+    if args is None:
+        return status
     with interruptible(), one_line_errors() as status:
         check_ranges(args, RANGES)
         os.makedirs(args.out, exist_ok=True)
