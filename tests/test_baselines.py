@@ -6,7 +6,7 @@ import pytest
 
 from dpdjax.baselines import (analytic_optimum_bound, bound_of, circle_geometry, optimize_ga,
                               optimize_geometry, optimize_pso)
-from dpdjax.baselines.__main__ import main
+from dpdjax.baselines.command import main
 from dpdjax.physics import World
 
 
