@@ -29,15 +29,23 @@ Three independent routes to the same 2x2 bound (docs/design.md section 4):
 All three are differentiable in the stations and the emitter and never return NaN: ranges
 are floored at ``MIN_RANGE`` and a singular information matrix gives a bound of +inf with a
 zero (finite) gradient.
+
+Several emitters (section "SEVERAL EMITTERS"; docs/design.md section 4): the 2H x 2H information
+on all positions with the gains [L, H] as nuisance, in closed form (:func:`fisher_information_multi`,
+array and waveform cross-ambiguity moments) and by autodiff (:func:`slepian_bangs_multi`), and
+per-emitter bounds (:func:`error_bounds_multi`).
 """
 
 from __future__ import annotations
+
+from typing import Tuple
 
 import jax
 import jax.numpy as jnp
 
 from dpdjax.physics import (SPEED_OF_LIGHT, Scenario, direction, element_offsets, mean_signal,
                             response, safe_norm, wavenumber)
+from dpdjax.physics import MultiScenario, effective_energy, mean_signal_multi, waveform_gram
 
 Array = jax.Array
 
@@ -216,3 +224,183 @@ def error_bound(scenario: Scenario) -> Array:
 
 __all__ = ["crlb", "crlb_fim", "crlb_closed_form", "fisher_information", "station_fisher",
            "error_bound", "waveform_constants", "response_gradient", "safe_norm", "MIN_RANGE"]
+
+
+# ---------------------------------------------------------------------------------------
+# SEVERAL EMITTERS (docs/design.md section 4)
+# ---------------------------------------------------------------------------------------
+# Parameters: all positions theta = (x_1, y_1, ..., x_H, y_H) (the 2H axis of every matrix
+# below, emitter-major) and the complex gains b_lh [L, H] as nuisance. The gains are per
+# station, so the nuisance block is block diagonal over stations and the Schur complement is a
+# sum of per-station terms; within a station it couples the emitters through the waveform
+# cross-correlations Q_j[h, h'] (physics.waveform_gram).
+
+
+def station_fisher_multi(station: Array, array_angle: Array, gains: Array, noise_var: Array, emitters: Array,
+                         *, gram: Array, freqs: Array, n_elements: int, carrier_hz: float) -> Array:
+    """Fisher information on all H positions from one station, gains concentrated out.  -> [2H, 2H] 1/m^2.
+
+    Closed form (docs/design.md section 4, "Several emitters"). With x_h = b_h gamma(p_h) s_h the
+    mean of emitter h, the derivatives are i b_h x_h g_h with the phase gradient
+    g_h,jm = kb_h d_m e_perp,h - (w_j / c) e_h, kb_h = kappa sin(gamma_h) / r_h. All sums over
+    (j, k, m) reduce to products of array and waveform cross-ambiguity moments of each pair:
+
+        A_p[h,h'] = sum_m d_m^p exp(i kappa d_m (cos gamma_h' - cos gamma_h)),
+        C_q[h,h'] = sum_j w^_j^q Q_j[h,h'] exp(-i w_j (tau_h' - tau_h)),   w^_j = w_j - mean(w),
+
+    (p, q = 0, 1, 2), giving T = X^H X = A_0 C_0 [H,H], V = X^H D [H, 2H], G = D^H D [2H, 2H], and
+
+        F = (2 / sigma^2) Re(G - V^H T^-1 V).
+
+    (Centring w is exact: the constant part of the range gradient is a gain-phase direction and
+    the Schur complement projects it out.) With orthogonal waveforms (Q_j diagonal) it splits
+    into H blocks equal to :func:`station_fisher`.
+
+    Args:
+      station: [2] m; array_angle: [] rad; gains: [H] complex b_lh; noise_var: [] sigma_l^2;
+      emitters: [H, 2] m; gram: [J, H, H] Q_j; freqs: [J] Hz.
+    """
+    H = emitters.shape[0]
+    r, e = jax.vmap(direction, in_axes=(None, 0))(station, emitters)  # [H], [H, 2]
+    r = jnp.maximum(r, MIN_RANGE)
+    e_perp = jnp.stack([-e[:, 1], e[:, 0]], -1)
+    axis = jnp.stack([jnp.cos(array_angle), jnp.sin(array_angle)])
+    cos_g, sin_g = e @ axis, e_perp @ axis
+    kappa = wavenumber(carrier_hz)
+    d = jnp.asarray(element_offsets(n_elements, carrier_hz), dtype=r.dtype)
+    kb = kappa * sin_g / r  # [H]
+    # Array moments A_p [H, H].
+    arr = jnp.exp(1j * kappa * d * (cos_g[None, :] - cos_g[:, None])[..., None])  # [H, H, M]
+    a0, a1, a2 = jnp.sum(arr, -1), jnp.sum(arr * d, -1), jnp.sum(arr * d ** 2, -1)
+    # Waveform cross-ambiguity moments C_q [H, H].
+    w = 2 * jnp.pi * freqs
+    wc = 2 * jnp.pi * (freqs - jnp.mean(freqs))
+    dtau = (r[None, :] - r[:, None]) / SPEED_OF_LIGHT
+    amb = jnp.transpose(gram, (1, 2, 0)) * jnp.exp(-1j * w * dtau[..., None])  # [H, H, J]
+    c0, c1, c2 = jnp.sum(amb, -1), jnp.sum(amb * wc, -1), jnp.sum(amb * wc ** 2, -1)
+    inv_c = 1.0 / SPEED_OF_LIGHT
+    t = a0 * c0
+    bear = kb[:, None] * e_perp  # [H, 2]: bearing part of g per unit d_m
+    rng = inv_c * e  # [H, 2]: range part of g per unit (-w^_j)
+    v = 1j * gains[None, :, None] * (bear[None] * (a1 * c0)[..., None] - rng[None] * (a0 * c1)[..., None])
+    outer = lambda x, y, m: x[:, :, None, None] * y[None, None, :, :] * m[:, None, :, None]
+    g = (jnp.conj(gains)[:, None, None, None] * gains[None, None, :, None]
+         * (outer(bear, bear, a2 * c0) - outer(bear, rng, a1 * c1) - outer(rng, bear, a1 * c1)
+            + outer(rng, rng, a0 * c2)))
+    v = v.reshape(H, 2 * H)
+    g = g.reshape(2 * H, 2 * H)
+    schur = g - jnp.conj(v).T @ jnp.linalg.solve(t, v)
+    return 2.0 / noise_var * jnp.real(schur)
+
+
+@jax.jit
+def fisher_information_multi(ms: MultiScenario) -> Array:
+    """Closed-form 2H x 2H Fisher information on all emitter positions (gains as nuisance).
+
+    Sum over stations of :func:`station_fisher_multi`; O(L H^2 (J + M)) after the Gram matrices.
+    Rows and columns ordered (x_1, y_1, ..., x_H, y_H). For H = 1 it is :func:`fisher_information`.
+    """
+    gram = waveform_gram(ms.waveforms)
+    fn = lambda st, ang, g, nv: station_fisher_multi(st, ang, g, nv, ms.emitters, gram=gram, freqs=ms.freqs,
+                                                     n_elements=ms.n_elements, carrier_hz=ms.carrier_hz)
+    return jnp.sum(jax.vmap(fn)(ms.stations, ms.array_angles, ms.gains, ms.noise_var), axis=0)
+
+
+@jax.jit
+def slepian_bangs_multi(ms: MultiScenario) -> Array:
+    """The same 2H x 2H information by autodiff: Slepian-Bangs on :func:`mean_signal_multi`.
+
+    FIM = 2 Re(J^H W^-1 J) over theta = (positions [2H], Re b [LH], Im b [LH]), J by
+    ``jax.jacfwd``, then the Schur complement F_pp - F_pb F_bb^-1 F_bp.  -> [2H, 2H] 1/m^2.
+    """
+    H, L = ms.n_emitters, ms.n_stations
+    gains = ms.gains
+
+    def mean_of(theta):
+        em = theta[:2 * H].reshape(H, 2)
+        b = (theta[2 * H:2 * H + L * H] + 1j * theta[2 * H + L * H:]).reshape(L, H)
+        return mean_signal_multi(ms.replace(emitters=em, gains=b.astype(gains.dtype)))
+
+    theta = jnp.concatenate([ms.emitters.reshape(-1), jnp.real(gains).reshape(-1), jnp.imag(gains).reshape(-1)])
+    jac = jax.jacfwd(mean_of)(theta)  # [L, J, K, M, P]
+    w_inv = (1.0 / ms.noise_var)[:, None, None, None, None]
+    n_p = theta.shape[0]
+    fim = 2 * jnp.real(jnp.conj(jac.reshape(-1, n_p)).T @ (w_inv * jac).reshape(-1, n_p))
+    f_pp, f_pb, f_bb = fim[:2 * H, :2 * H], fim[:2 * H, 2 * H:], fim[2 * H:, 2 * H:]
+    return f_pp - f_pb @ jnp.linalg.solve(f_bb, f_pb.T)
+
+
+def _safe_inv_spd(f: Array) -> Tuple[Array, Array]:
+    """(F^-1, ok) for a symmetric positive semi-definite F [n, n]; +inf entries where singular.
+
+    Jacobi-scaled Cholesky: singular (or numerically singular, relative pivot below 1e-12 in
+    float64, 1e-7 in float32) gives ok = False, an all-inf inverse and a zero gradient.
+    """
+    n = f.shape[-1]
+    diag = jnp.diagonal(f)
+    pos = jnp.all(diag > 0)
+    s = jnp.sqrt(jnp.where(diag > 0, diag, 1.0))
+    fs = f / (s[:, None] * s[None, :])
+    chol = jnp.linalg.cholesky(jax.lax.stop_gradient(fs))
+    tol = 1e-12 if f.dtype == jnp.float64 else 1e-7
+    pivots = jnp.diagonal(chol) ** 2
+    ok = pos & jnp.all(jnp.isfinite(chol)) & jnp.all(pivots > tol)
+    fs_safe = jnp.where(ok, fs, jnp.eye(n, dtype=f.dtype))
+    inv = jnp.linalg.inv(fs_safe) / (s[:, None] * s[None, :])
+    return jnp.where(ok, inv, jnp.inf), ok
+
+
+def _block_bounds(f: Array) -> Array:
+    """sqrt(trace) of each 2x2 diagonal block of F^-1, F [2H, 2H] -> [H] m (+inf if singular)."""
+    inv, ok = _safe_inv_spd(f)
+    H = f.shape[-1] // 2
+    blocks = inv.reshape(H, 2, H, 2)
+    tr = jnp.stack([blocks[h, 0, h, 0] + blocks[h, 1, h, 1] for h in range(H)])
+    good = ok & jnp.all(tr > 0)
+    return jnp.where(good, jnp.sqrt(jnp.where(good, tr, 1.0)), jnp.inf)
+
+
+@jax.jit
+def crlb_multi(ms: MultiScenario) -> Array:
+    """Joint CRLB on all positions: inverse of :func:`fisher_information_multi`.  -> [2H, 2H] m^2."""
+    return _safe_inv_spd(fisher_information_multi(ms))[0]
+
+
+@jax.jit
+def crlb_fim_multi(ms: MultiScenario) -> Array:
+    """Joint CRLB by autodiff: inverse of :func:`slepian_bangs_multi`.  -> [2H, 2H] m^2."""
+    return _safe_inv_spd(slepian_bangs_multi(ms))[0]
+
+
+@jax.jit
+def error_bounds_multi(ms: MultiScenario) -> Array:
+    """Per-emitter position error bound sqrt(trace [CRLB]_hh) (2x2 diagonal blocks), m.  -> [H].
+
+    The RMSE bound for each emitter of any unbiased joint estimator (e.g.
+    :func:`dpdjax.estimator.estimate_multi`), the other positions and all gains unknown. Closed
+    form; +inf for all emitters when the joint information is singular.
+    """
+    return _block_bounds(fisher_information_multi(ms))
+
+
+@jax.jit
+def decoupled_fisher_information(ms: MultiScenario) -> Array:
+    """Fisher information of each p_h from its own eq. 12 column u_h alone.  -> [H, 2, 2] 1/m^2.
+
+    u_h(l, j) ~ CN(b_lh gamma_l(p_h)(j), sigma_l^2 / E_hj I_M), independent over (l, j, m)
+    (:func:`dpdjax.physics.effective_energy`): the single-emitter model with S_j -> E_hj, so this is
+    :func:`fisher_information` with those energies. The per-emitter eq. 14 estimator
+    (``estimate_multi(..., n_joint=0)``) attains it; with correlated waveforms it is below the
+    joint information (by 1 - rho^2 for well-separated emitters of equal energy).
+    """
+    e = effective_energy(ms.waveforms)  # [H, J]
+
+    def one(h):
+        sc = ms.emitter_scenario(h)
+        return fisher_information(sc.replace(waveform=jnp.sqrt(e[h])[:, None].astype(sc.waveform.dtype)))
+
+    return jnp.stack([one(h) for h in range(ms.n_emitters)])
+
+
+__all__ += ["fisher_information_multi", "station_fisher_multi", "slepian_bangs_multi", "crlb_multi",
+            "crlb_fim_multi", "error_bounds_multi", "decoupled_fisher_information"]

@@ -11,6 +11,10 @@ and the maximum-likelihood position, with the unknown gains b_l concentrated out
 :func:`estimate` searches C on a coarse grid over the bounds, then refines the best cell with
 trust-region Newton steps on log C (its Hessian is cheap: p is 2-D), which reaches sub-grid,
 CRLB-level accuracy. Everything is jittable and vmappable over realisations.
+
+Several emitters (section "SEVERAL EMITTERS"; docs/design.md section 3): eq. 12 with the H x H
+Z_vv(j)^-1 (:func:`dpd_statistic_multi`), eq. 14 per emitter from its own column u_h, searched
+over the whole map and vmapped over h, then a joint ML refinement (:func:`estimate_multi`).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import jax
 import jax.numpy as jnp
 
 from dpdjax.physics import SPEED_OF_LIGHT, Scenario, element_offsets, synthesize, wavenumber
+from dpdjax.physics import MultiScenario, effective_energy, synthesize_multi, waveform_gram
 
 Array = jax.Array
 Bounds = Tuple[Tuple[float, float], Tuple[float, float]]
@@ -181,7 +186,13 @@ def refine(u: Array, scenario: Scenario, p0: Array, *, radius: float = DEFAULT_R
     radius then doubles, else it shrinks by 4). Used after the grid search and, warm-started,
     by the environment to track the emitter step by step.
     """
-    y = _weighted_statistic(u, scenario)
+    return _refine_weighted(_weighted_statistic(u, scenario), scenario, p0, radius=radius, n_iter=n_iter,
+                            bounds=bounds)
+
+
+def _refine_weighted(y: Array, scenario, p0: Array, *, radius: float, n_iter: int,
+                     bounds: Bounds | None) -> Array:
+    """:func:`refine` on the weighted statistic y [L,J,M] (reads only the array and bin fields)."""
     neg_log = lambda p: -jnp.log(_cost_weighted(y, scenario, p[None])[0] + jnp.finfo(p.dtype).tiny)
     grad_hess = jax.value_and_grad(neg_log)
     hess = jax.hessian(neg_log)
@@ -275,3 +286,236 @@ def squared_errors(key: Array, scenario: Scenario, n: int, *, bounds: Bounds,
         return jnp.sum((p_hat - scenario.emitter) ** 2)
 
     return jax.lax.map(one, jax.random.split(key, n), batch_size=min(batch_size, n))
+
+
+# ---------------------------------------------------------------------------------------
+# SEVERAL EMITTERS (eqs. 12-14 for H transmitters; docs/design.md section 3)
+# ---------------------------------------------------------------------------------------
+# With Q_j = waveform_gram(waveforms) [J, H, H] (Q_j[h, h'] = sum_k conj(s_h) s_h'), the
+# matched-filter outputs y_h(l, j) = sum_k conj(s_h(j,k)) z_l(j,k) satisfy y = Q_j U on noise-free
+# data, so eq. 12, U(j) = Z_zv(j) Z_vv(j)^-1, is U = Q_j^-1 y per bin: U_h(l, j) = b_lh gamma_l(p_h)(j)
+# exactly, every other emitter removed, with noise CN(0, sigma_l^2 Q_j^-1) across h.
+#
+# Per emitter (eqs. 13-14): u_h's noise is CN(0, sigma_l^2 / E_hj I_M) with the effective energy
+# E_hj = 1 / [Q_j^-1]_hh (the energy of s_h orthogonal to the other waveforms; E_hj = S_j for
+# H = 1), so eq. 14 on u_h weights bin j by E_hj: the ML position from u_h alone. With correlated
+# waveforms that loses the information the other emitters' known structure carries (a factor
+# 1 - rho^2 for well-separated emitters of equal energy); :func:`refine_joint` recovers it by
+# maximising the joint likelihood, concentrated over all gains:
+#     C(p_1..p_H) = sum_l sigma_l^-2 c_l^H T_l^-1 c_l,
+#     c_lh = sum_jm conj(gamma_lh(j,m)) y_lh(j,m),   T_l[h,h'] = sum_jm conj(gamma_lh) Q_j[h,h'] gamma_lh',
+# (gamma_lh = gamma_l(p_h)), which for H = 1 is eq. 14 divided by M S.
+
+
+def matched_filter_multi(z: Array, waveforms: Array) -> Array:
+    """y_h(l, j) = sum_k conj(s_h(j,k)) z_l(j,k) (K times the paper's Z_zv).  z [L,J,K,M] -> [H,L,J,M]."""
+    return jnp.einsum("hjk,ljkm->hljm", jnp.conj(waveforms), z)
+
+
+def _decorrelate(y: Array, gram: Array) -> Array:
+    """U[:, l, j, m] = Q_j^-1 y[:, l, j, m].  y [H,L,J,M], gram [J,H,H] -> [H,L,J,M]."""
+    H, L, J, M = y.shape
+    yj = jnp.transpose(y, (2, 0, 1, 3)).reshape(J, H, L * M)
+    x = jnp.linalg.solve(gram.astype(y.dtype), yj)
+    return jnp.transpose(x.reshape(J, H, L, M), (1, 2, 0, 3))
+
+
+def dpd_statistic_multi(z: Array, ms: MultiScenario) -> Array:
+    """Eq. 12 for H emitters: U(j) = Z_zv(j) Z_vv(j)^-1, emitter axis first.  z [L,J,K,M] -> [H,L,J,M].
+
+    Z_zv(j) = (1/K) sum_k z(j,k) v(j,k)^H, Z_vv(j) = (1/K) sum_k v v^H, v = (s_1..s_H). Computed as
+    Q_j^-1 y (see the section comment). U[h] is the paper's u_h; for H = 1 it is
+    :func:`dpd_statistic`. Needs every Z_vv(j) invertible (K >= H, independent waveforms).
+    """
+    return _decorrelate(matched_filter_multi(z, ms.waveforms), waveform_gram(ms.waveforms))
+
+
+def noise_estimate_multi(z: Array, ms: MultiScenario) -> Array:
+    """Per-station noise variance from the eq. 12 least-squares residual.  [L].
+
+    sigma_hat_l^2 = sum_jkm |z_l(j,k) - sum_h s_h(j,k) U_h(l,j)|^2 / ((K-H) J M): unbiased
+    (needs K > H); :func:`noise_estimate` for H = 1.
+    """
+    u = dpd_statistic_multi(z, ms)
+    resid = z - jnp.einsum("hljm,hjk->ljkm", u, ms.waveforms)
+    dof = max(ms.n_snapshots - ms.n_emitters, 1) * ms.n_bins * ms.n_elements
+    return jnp.sum(jnp.abs(resid) ** 2, axis=(1, 2, 3)) / dof
+
+
+def _weighted_statistic_multi(u: Array, ms: MultiScenario) -> Array:
+    """E_hj u_h(l, j) / sigma_l: eq. 14's data term for each emitter.  [H, L, J, M]."""
+    e = effective_energy(ms.waveforms).astype(jnp.real(u).dtype)
+    return u * e[:, None, :, None] / jnp.sqrt(ms.noise_var)[None, :, None, None]
+
+
+def cost_multi_from_statistic(u: Array, ms: MultiScenario, points: Array, method: str = "direct") -> Array:
+    """Eq. 14 for each emitter from its own u_h: u [H,L,J,M], points [G,2] -> [H, G].
+
+    C_h(p) = sum_l sigma_l^-2 |sum_j E_hj exp(+i w_j tau_l(p)) a_l(p)^H u_h(l, j)|^2 (eq. 13 with
+    the corrected weights; see :func:`effective_energy`). ``method`` as in :func:`cost_from_statistic`.
+    """
+    y = _weighted_statistic_multi(u, ms)
+    if method == "fft":
+        return jax.vmap(lambda yh: _cost_weighted_fft(yh, ms, points))(y)
+    if method != "direct":
+        raise ValueError(f"method: must be 'direct' or 'fft', got {method!r}")
+    return jax.vmap(lambda yh: _cost_weighted(yh, ms, points))(y)
+
+
+def estimate_each_from_statistic(u: Array, ms: MultiScenario, *, bounds: Bounds,
+                                 resolution: float = DEFAULT_RESOLUTION, n_refine: int = DEFAULT_N_REFINE,
+                                 method: str = "fft") -> Array:
+    """Eqs. 13-14 per emitter: grid search of C_h over ``bounds`` and Newton refinement, vmapped over h.
+
+    u [H,L,J,M] (from :func:`dpd_statistic_multi`) -> [H, 2] m. Emitter h is found from u_h alone.
+    """
+    if method not in ("fft", "direct"):
+        raise ValueError(f"method: must be 'direct' or 'fft', got {method!r}")
+    pts, _ = grid_points(bounds, resolution)
+    pts = pts.astype(jnp.real(u).dtype)
+    y = _weighted_statistic_multi(u, ms)
+
+    def one(yh):
+        cost = _cost_weighted_fft(yh, ms, pts) if method == "fft" else _cost_weighted(yh, ms, pts)
+        return _refine_weighted(yh, ms, pts[jnp.argmax(cost)], radius=resolution, n_iter=n_refine,
+                                bounds=bounds)
+
+    return jax.vmap(one)(y)
+
+
+def _joint_terms(y: Array, gram: Array, ms: MultiScenario, emitters: Array) -> Tuple[Array, Array]:
+    """c [L, H] and T [L, H, H] of the concentrated joint likelihood at candidate emitters [H, 2]."""
+    r, steer_conj = _ranges_and_steering(ms, emitters)  # [H, L], [H, L, M]
+    phase = jnp.exp(1j * 2 * jnp.pi * (r / SPEED_OF_LIGHT)[..., None] * ms.freqs)  # exp(+i w tau) [H, L, J]
+    c = jnp.einsum("hlj,hlm,hljm->lh", phase, steer_conj, y)
+    arr = jnp.einsum("hlm,glm->lhg", steer_conj, jnp.conj(steer_conj))
+    dly = jnp.einsum("hlj,glj,jhg->lhg", phase, jnp.conj(phase), gram.astype(phase.dtype))
+    return c, arr * dly
+
+
+def joint_cost_from_statistic(u: Array, ms: MultiScenario, emitters: Array) -> Array:
+    """Concentrated joint log-likelihood term C(p_1..p_H) (section comment) at emitters [H, 2].  -> [].
+
+    Maximal at the joint ML positions; for H = 1 it is eq. 14's C(p) / (M S).
+    """
+    gram = waveform_gram(ms.waveforms)
+    y = jnp.einsum("jhg,gljm->hljm", gram.astype(u.dtype), u)
+    return _joint_cost(y, gram, ms, emitters)
+
+
+def _joint_cost(y: Array, gram: Array, ms: MultiScenario, emitters: Array) -> Array:
+    c, t = _joint_terms(y, gram, ms, emitters)
+    quad = jnp.real(jnp.einsum("lh,lh->l", jnp.conj(c), jnp.linalg.solve(t, c[..., None])[..., 0]))
+    return jnp.sum(quad / ms.noise_var)
+
+
+def refine_joint(u: Array, ms: MultiScenario, p0: Array, *, radius: float = DEFAULT_RESOLUTION,
+                 n_iter: int = DEFAULT_N_REFINE, bounds: Bounds | None = None) -> Array:
+    """Joint ML refinement of all positions p0 [H, 2] m by trust-region Newton on -log C.  -> [H, 2] m.
+
+    C is :func:`joint_cost_from_statistic`. As :func:`refine`, in 2H dimensions: the Newton step
+    where the Hessian is positive definite (by its eigenvalues), a gradient step of the trust
+    length otherwise, clipped to the trust radius (Euclidean norm over all 2H coordinates) and
+    to ``bounds``; kept only if C increases.
+    """
+    H = p0.shape[0]
+    gram = waveform_gram(ms.waveforms)
+    y = jnp.einsum("jhg,gljm->hljm", gram.astype(u.dtype), u)
+    tiny = jnp.finfo(p0.dtype).tiny
+    neg_log = lambda q: -jnp.log(_joint_cost(y, gram, ms, q.reshape(H, 2)) + tiny)
+    grad_fn = jax.grad(neg_log)
+    hess_fn = jax.hessian(neg_log)
+    radius = jnp.asarray(radius, p0.dtype)
+    lo = hi = None
+    if bounds is not None:
+        lo = jnp.tile(jnp.array([bounds[0][0], bounds[1][0]], p0.dtype), H)
+        hi = jnp.tile(jnp.array([bounds[0][1], bounds[1][1]], p0.dtype), H)
+
+    def body(_, carry):
+        q, fq, rad = carry
+        g = grad_fn(q)
+        h = hess_fn(q)
+        h = 0.5 * (h + h.T)
+        evals, evecs = jnp.linalg.eigh(h)
+        pd = evals[0] > 0
+        evals_safe = jnp.where(pd, evals, 1.0)
+        newton = -evecs @ ((evecs.T @ g) / evals_safe)
+        gnorm = jnp.sqrt(jnp.sum(g * g)) + tiny
+        step = jnp.where(pd, newton, -g / gnorm * rad)
+        snorm = jnp.sqrt(jnp.sum(step * step)) + tiny
+        q_new = q + step * jnp.minimum(1.0, rad / snorm)
+        if bounds is not None:
+            q_new = jnp.clip(q_new, lo, hi)
+        f_new = neg_log(q_new)
+        accept = f_new <= fq
+        q = jnp.where(accept, q_new, q)
+        fq = jnp.where(accept, f_new, fq)
+        rad = jnp.where(accept, jnp.minimum(2 * rad, 4 * radius), rad / 4)
+        return q, fq, rad
+
+    q0 = p0.reshape(-1)
+    q, _, _ = jax.lax.fori_loop(0, n_iter, body, (q0, neg_log(q0), radius))
+    return q.reshape(H, 2)
+
+
+def estimate_multi_from_statistic(u: Array, ms: MultiScenario, *, bounds: Bounds,
+                                  resolution: float = DEFAULT_RESOLUTION, n_refine: int = DEFAULT_N_REFINE,
+                                  n_joint: int = DEFAULT_N_REFINE, method: str = "fft") -> Array:
+    """:func:`estimate_multi` from the eq. 12 statistic u [H,L,J,M].  -> [H, 2] m."""
+    p = estimate_each_from_statistic(u, ms, bounds=bounds, resolution=resolution, n_refine=n_refine,
+                                     method=method)
+    if n_joint > 0:
+        p = refine_joint(u, ms, p, radius=resolution, n_iter=n_joint, bounds=bounds)
+    return p
+
+
+@functools.partial(jax.jit, static_argnames=("bounds", "resolution", "n_refine", "n_joint", "method"))
+def estimate_multi(z: Array, ms: MultiScenario, *, bounds: Bounds, resolution: float = DEFAULT_RESOLUTION,
+                   n_refine: int = DEFAULT_N_REFINE, n_joint: int = DEFAULT_N_REFINE,
+                   method: str = "fft") -> Array:
+    """DPD positions of H emitters: eq. 12, then eqs. 13-14 per emitter, then joint refinement.
+
+    Each emitter is searched over the whole of ``bounds`` from its own u_h (vmapped over h),
+    refined with ``n_refine`` Newton steps on its eq. 14 cost, and then all positions are
+    refined together with ``n_joint`` steps of :func:`refine_joint` (the joint ML, which reaches
+    the joint CRLB with correlated waveforms; ``n_joint = 0`` leaves the per-emitter eq. 14
+    estimates). Never reads ``emitters`` or ``gains``.
+
+    Args:
+      z: [L, J, K, M] complex observations (e.g. :func:`dpdjax.physics.synthesize_multi`).
+      ms: known geometry and waveforms [H, J, K].
+      bounds, resolution, n_refine, method: static, as in :func:`estimate`; n_joint: static int.
+    Returns:
+      [H, 2] m, one row per emitter (in the order of ``ms.waveforms``).
+
+    Example:
+      >>> ms = make_multi_scenario(stations=jnp.array([[2e3, 0.], [0., 2e3], [-2e3, -5e2]]),
+      ...                          emitters=jnp.array([[0., 0.], [500., 0.]]))
+      >>> p = estimate_multi(mean_signal_multi(ms), ms, bounds=((-5e3, 5e3), (-5e3, 5e3)))
+    """
+    u = dpd_statistic_multi(z, ms)
+    return estimate_multi_from_statistic(u, ms, bounds=bounds, resolution=resolution, n_refine=n_refine,
+                                         n_joint=n_joint, method=method)
+
+
+def squared_errors_multi(key: Array, ms: MultiScenario, n: int, *, bounds: Bounds,
+                         resolution: float = DEFAULT_RESOLUTION, n_refine: int = DEFAULT_N_REFINE,
+                         n_joint: int = DEFAULT_N_REFINE, batch_size: int = 64) -> Array:
+    """||p_hat_h - p_h||^2 per emitter for ``n`` realisations of full synthesis.  -> [n, H] m^2."""
+    def one(k):
+        u = dpd_statistic_multi(synthesize_multi(k, ms), ms)
+        p_hat = estimate_multi_from_statistic(u, ms, bounds=bounds, resolution=resolution,
+                                              n_refine=n_refine, n_joint=n_joint)
+        return jnp.sum((p_hat - ms.emitters) ** 2, axis=-1)
+
+    return jax.lax.map(one, jax.random.split(key, n), batch_size=min(batch_size, n))
+
+
+@functools.partial(jax.jit, static_argnames=("n", "bounds", "resolution", "n_refine", "n_joint", "batch_size"))
+def rmse_multi(key: Array, ms: MultiScenario, n: int, *, bounds: Bounds,
+               resolution: float = DEFAULT_RESOLUTION, n_refine: int = DEFAULT_N_REFINE,
+               n_joint: int = DEFAULT_N_REFINE, batch_size: int = 64) -> Array:
+    """Per-emitter Monte-Carlo RMSE of :func:`estimate_multi` (eq. 28 for each h).  -> [H] m."""
+    se = squared_errors_multi(key, ms, n, bounds=bounds, resolution=resolution, n_refine=n_refine,
+                              n_joint=n_joint, batch_size=batch_size)
+    return jnp.sqrt(jnp.mean(se, axis=0))

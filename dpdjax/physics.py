@@ -17,6 +17,11 @@ float32 accurate (positions are O(1e4) m, never O(1e7)).
 The world (paper section 4.1) is :class:`World`: a square map with an emitter, a forbidden
 disc around it, free-space path loss, and a smooth low-SNR noise field made of anisotropic
 bumps in dB.
+
+Several emitters (the paper's eq. 1 with H transmitters) live in :class:`MultiScenario` with an
+explicit emitter axis (``emitters [H, 2]``, ``waveforms [H, J, K]``, ``gains [L, H]``) and the
+``*_multi`` functions; the single-emitter API is untouched, and ``MultiScenario.from_scenario``
+gives its H = 1 equivalent.
 """
 
 from __future__ import annotations
@@ -540,4 +545,271 @@ def sample_statistic(key: Array, scenario: Scenario) -> Tuple[Array, Array]:
     noise = scale * (jax.random.normal(ku1, mean.shape, real_dtype) + 1j * jax.random.normal(ku2, mean.shape, real_dtype))
     dof = max(K - 1, 1) * J * M
     resid = scenario.noise_var * jax.random.gamma(k_r, float(dof), (L,), real_dtype)
+    return mean + noise, resid / dof
+
+
+# ---------------------------------------------------------------------------------------
+# SEVERAL EMITTERS (the paper's H-transmitter model, eqs. 1, 5-8, 12)
+# ---------------------------------------------------------------------------------------
+# The single-emitter API above is left exactly as it is. H emitters live in their own pytree,
+# MultiScenario, with an explicit leading emitter axis; MultiScenario.from_scenario lifts a
+# Scenario to H = 1 and the *_multi functions then reproduce the single-emitter results (to
+# rounding; tested to 1e-12 in float64, with the same random draws). docs/design.md section 2.
+#
+# Notation. v(j,k) = [s_1(j,k), ..., s_H(j,k)]^T in C^H (the paper's v_bar, eq. 5). The
+# waveform Gram matrix of bin j is
+#     Q_j[h, h'] = sum_k conj(s_h(j,k)) s_h'(j,k)          (Hermitian, [H, H]),
+# so the paper's Z_vv(j) = (1/K) sum_k v v^H = conj(Q_j) / K = Q_j^T / K, and Q_j[h, h] = S_hj.
+
+
+@struct.dataclass
+class MultiScenario:
+    """H emitters with known waveforms, seen by L stations through one noise field.
+
+        z_l(j,k) = sum_h b_lh gamma_l(p_h)(j) s_h(j,k) + n_l(j,k),   n_l ~ CN(0, sigma_l^2 I_M)
+
+    (the paper's eq. 1 after the DFT of eqs. 2-4; docs/design.md section 2).
+
+    Attributes:
+      stations: [L, 2] m; array_angles: [L] rad (as in :class:`Scenario`).
+      emitters: [H, 2] m, true transmitter positions p_h.
+      freqs: [J] Hz.
+      waveforms: [H, J, K] complex, the known s_h(j,k) (correlated across h or not).
+      gains: [L, H] complex, channel gains b_lh (unknown to the estimator).
+      noise_var: [L], per-element noise variance sigma_l^2 (common to all emitters).
+      carrier_hz: static float; n_elements: static int, M.
+
+    Example:
+      >>> ms = MultiScenario.from_scenario(make_scenario(stations=jnp.array([[2e3, 0.], [0., 2e3]]),
+      ...                                                emitter=jnp.zeros(2)))
+      >>> ms.emitters.shape, ms.waveforms.shape, ms.gains.shape
+      ((1, 2), (1, 32, 8), (2, 1))
+    """
+
+    stations: Array
+    array_angles: Array
+    emitters: Array
+    freqs: Array
+    waveforms: Array
+    gains: Array
+    noise_var: Array
+    carrier_hz: float = struct.field(pytree_node=False, default=DEFAULT_CARRIER_HZ)
+    n_elements: int = struct.field(pytree_node=False, default=DEFAULT_N_ELEMENTS)
+
+    @property
+    def n_emitters(self) -> int:
+        return self.emitters.shape[-2]
+
+    @property
+    def n_stations(self) -> int:
+        return self.stations.shape[-2]
+
+    @property
+    def n_bins(self) -> int:
+        return self.freqs.shape[-1]
+
+    @property
+    def n_snapshots(self) -> int:
+        return self.waveforms.shape[-1]
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario) -> "MultiScenario":
+        """The H = 1 multi-emitter view of a single-emitter :class:`Scenario` (no copies of data)."""
+        return cls(stations=scenario.stations, array_angles=scenario.array_angles,
+                   emitters=scenario.emitter[None, :], freqs=scenario.freqs,
+                   waveforms=scenario.waveform[None], gains=scenario.gains[:, None],
+                   noise_var=scenario.noise_var, carrier_hz=scenario.carrier_hz,
+                   n_elements=scenario.n_elements)
+
+    def emitter_scenario(self, h: int) -> Scenario:
+        """Emitter ``h`` (static int) alone: a :class:`Scenario` with its position, waveform, gains."""
+        return Scenario(stations=self.stations, array_angles=self.array_angles, emitter=self.emitters[h],
+                        freqs=self.freqs, waveform=self.waveforms[h], gains=self.gains[:, h],
+                        noise_var=self.noise_var, carrier_hz=self.carrier_hz, n_elements=self.n_elements)
+
+    def validate(self) -> "MultiScenario":
+        """Check shapes and values (concrete arrays only); raise ValueError naming the field.
+
+        Does not require Z_vv(j) to be invertible (the Fisher information exists without it,
+        e.g. for waveforms on disjoint bins); :func:`waveforms_separable` checks that.
+        """
+        _check(self.n_elements >= 1 and int(self.n_elements) == self.n_elements,
+               "n_elements", f"must be an integer >= 1, got {self.n_elements}")
+        _check(np.isfinite(self.carrier_hz) and self.carrier_hz > 0,
+               "carrier_hz", f"must be finite and > 0, got {self.carrier_hz}")
+        st = np.asarray(self.stations)
+        _check(st.ndim == 2 and st.shape[1] == 2 and st.shape[0] >= 1,
+               "stations", f"must have shape [L, 2] with L >= 1, got {st.shape}")
+        L = st.shape[0]
+        em = np.asarray(self.emitters)
+        _check(em.ndim == 2 and em.shape[1] == 2 and em.shape[0] >= 1,
+               "emitters", f"must have shape [H, 2] with H >= 1, got {em.shape}")
+        H = em.shape[0]
+        _shape(self.array_angles, (L,), "array_angles")
+        fr = np.asarray(self.freqs)
+        _check(fr.ndim == 1 and fr.shape[0] >= 1, "freqs", f"must have shape [J] with J >= 1, got {fr.shape}")
+        wf = np.asarray(self.waveforms)
+        _check(wf.ndim == 3 and wf.shape[0] == H and wf.shape[1] == fr.shape[0] and wf.shape[2] >= 1,
+               "waveforms", f"must have shape [H={H}, J={fr.shape[0]}, K>=1], got {wf.shape}")
+        _check(np.all(np.sum(np.abs(wf) ** 2, axis=(1, 2)) > 0), "waveforms",
+               "every emitter must carry energy (sum_jk |s_h(j,k)|^2 > 0)")
+        _shape(self.gains, (L, H), "gains")
+        _shape(self.noise_var, (L,), "noise_var")
+        _check(np.all(np.asarray(self.noise_var) > 0), "noise_var", "must be > 0 for every station")
+        for name in ("stations", "emitters", "array_angles", "freqs", "waveforms", "gains", "noise_var"):
+            _check(np.all(np.isfinite(np.asarray(getattr(self, name)))), name, "must be finite")
+        return self
+
+
+def make_multi_scenario(*, stations, emitters, array_angles=None, freqs=None, waveforms=None, gains=None,
+                        noise_var=None, carrier_hz: float = DEFAULT_CARRIER_HZ,
+                        n_elements: int = DEFAULT_N_ELEMENTS, key=None) -> MultiScenario:
+    """Build and validate a :class:`MultiScenario`, filling unspecified fields with defaults.
+
+    Defaults: arrays broadside to the emitters' centroid, the default centred bins, H
+    independent unit-modulus waveforms from ``key`` (or key 0; see :func:`correlated_waveforms`
+    for a prescribed correlation), unit gains [L, H] and unit noise.
+    """
+    stations = jnp.asarray(stations)
+    emitters = jnp.asarray(emitters)
+    if stations.ndim != 2 or stations.shape[-1] != 2:
+        raise ValueError(f"stations: must have shape [L, 2], got {list(stations.shape)}")
+    if emitters.ndim != 2 or emitters.shape[-1] != 2:
+        raise ValueError(f"emitters: must have shape [H, 2], got {list(emitters.shape)}")
+    L, H = stations.shape[0], emitters.shape[0]
+    if array_angles is None:
+        array_angles = broadside_angles(stations, jnp.mean(emitters, axis=0))
+    freqs = centred_freqs() if freqs is None else jnp.asarray(freqs)
+    if waveforms is None:
+        keys = jax.random.split(jax.random.PRNGKey(0) if key is None else key, H)
+        waveforms = jax.vmap(lambda k: unit_waveform(k, freqs.shape[0]))(keys)
+    gains = jnp.ones((L, H), jnp.complex64) if gains is None else jnp.asarray(gains)
+    noise_var = jnp.ones((L,)) if noise_var is None else jnp.asarray(noise_var)
+    ms = MultiScenario(stations=stations, array_angles=jnp.asarray(array_angles), emitters=emitters,
+                       freqs=freqs, waveforms=jnp.asarray(waveforms), gains=gains, noise_var=noise_var,
+                       carrier_hz=float(carrier_hz), n_elements=int(n_elements))
+    return ms.validate()
+
+
+def correlated_waveforms(key: Array, n_emitters: int, correlation: float = 0.0,
+                         n_bins: int = DEFAULT_N_BINS, n_snapshots: int = DEFAULT_N_SNAPSHOTS) -> Array:
+    """H waveforms whose sample correlation in every bin is exactly ``correlation``.  [H, J, K] complex.
+
+    Per bin j: Q_j = sum_k conj(v) v^T = K C with C = (1 - rho) I + rho 1 1^T (unit diagonal,
+    every off-diagonal rho; needs -1/(H-1) < rho < 1 and K >= H). Built as sqrt(K) Y R with Y
+    [K, H] the orthonormalised columns of a complex Gaussian draw and R the upper Cholesky factor
+    of C (C = R^H R). ``correlation = 0`` gives codes orthogonal over k in every bin. Energy per
+    bin S_hj = K (as for :func:`unit_waveform`), but not unit modulus.
+    """
+    H, J, K = int(n_emitters), int(n_bins), int(n_snapshots)
+    if not K >= H:
+        raise ValueError(f"n_snapshots: need K >= H = {H} for linearly independent waveforms, got {K}")
+    rho = float(correlation)
+    if not (H == 1 or -1.0 / (H - 1) < rho < 1.0):
+        raise ValueError(f"correlation: must lie in (-1/(H-1), 1) for H = {H}, got {rho}")
+    kr, ki = jax.random.split(key)
+    g = jax.random.normal(kr, (J, K, H)) + 1j * jax.random.normal(ki, (J, K, H))
+    y, _ = jnp.linalg.qr(g)  # [J, K, H], y^H y = I
+    c = (1.0 - rho) * np.eye(H) + rho * np.ones((H, H))
+    r = np.linalg.cholesky(c).T  # upper, c = r^T r (real)
+    v = math.sqrt(K) * y @ jnp.asarray(r, dtype=y.dtype)  # [J, K, H]
+    return jnp.transpose(v, (2, 0, 1))
+
+
+def waveform_gram(waveforms: Array) -> Array:
+    """Q_j[h, h'] = sum_k conj(s_h(j,k)) s_h'(j,k): the waveforms' Gram matrix per bin.  [J, H, H].
+
+    The paper's Z_vv(j) (eq. 12) is conj(Q_j) / K. For H = 1 it is S_j.
+    """
+    return jnp.einsum("hjk,gjk->jhg", jnp.conj(waveforms), waveforms)
+
+
+def effective_energy(waveforms: Array) -> Array:
+    """E_hj = 1 / [Q_j^-1]_hh: the inverse noise variance of the eq. 12 estimate u_h(j) per unit sigma^2.  [H, J].
+
+    The energy of s_h(j, .) orthogonal to the other emitters' waveforms: S_j for H = 1,
+    S_hj (1 - rho^2) for two waveforms of equal energy with correlation rho.
+    """
+    q = waveform_gram(waveforms)
+    diag = jnp.real(jnp.diagonal(jnp.linalg.inv(q), axis1=-2, axis2=-1))  # [J, H]
+    return jnp.transpose(1.0 / diag)
+
+
+def waveforms_separable(waveforms: Array, rtol: float = 1e-6) -> bool:
+    """Whether every Z_vv(j) is invertible (concrete arrays): needed by eq. 12 for H >= 2."""
+    q = np.asarray(waveform_gram(waveforms))
+    ev = np.linalg.eigvalsh(q)  # [J, H], ascending
+    return bool(np.all(ev[:, 0] > rtol * np.maximum(ev[:, -1], np.finfo(float).tiny)))
+
+
+def multi_response(ms: MultiScenario) -> Array:
+    """gamma_l(p_h)(j, m) for every emitter and station: [H, L, J, M] complex (eq. 8's Gamma_h)."""
+    fn = lambda p: response(ms, p)  # reads only the array and bin fields
+    return jax.vmap(fn)(ms.emitters)
+
+
+def multi_statistic_mean(ms: MultiScenario) -> Array:
+    """A_h(l, j) = b_lh gamma_l(p_h)(j): the noise-free eq. 12 statistic.  [H, L, J, M] complex."""
+    return jnp.transpose(ms.gains)[:, :, None, None] * multi_response(ms)
+
+
+def mean_signal_multi(ms: MultiScenario) -> Array:
+    """Noise-free sum_h b_lh gamma_l(p_h)(j) s_h(j,k) (eq. 1 in bins, eqs. 5-8).  [L, J, K, M] complex."""
+    a = multi_statistic_mean(ms)  # [H, L, J, M]
+    return jnp.einsum("hljm,hjk->ljkm", a, ms.waveforms)
+
+
+def synthesize_multi(key: Array, ms: MultiScenario) -> Array:
+    """Noisy observations: :func:`mean_signal_multi` + CN(0, sigma_l^2 I_M).  [L, J, K, M].
+
+    Draws the noise exactly as :func:`synthesize` does (same key use, same numbers).
+    """
+    mu = mean_signal_multi(ms)
+    kr, ki = jax.random.split(key)
+    real_dtype = jnp.real(mu).dtype
+    scale = jnp.sqrt(ms.noise_var / 2.0)[:, None, None, None].astype(real_dtype)
+    noise = scale * (jax.random.normal(kr, mu.shape, real_dtype) + 1j * jax.random.normal(ki, mu.shape, real_dtype))
+    return mu + noise
+
+
+def statistic_noise_factor(waveforms: Array) -> Array:
+    """Lower Cholesky factor C_j of Q_j^-1 (Q_j = :func:`waveform_gram`).  [J, H, H].
+
+    The eq. 12 noise N(j)[:, l, m] in C^H is CN(0, sigma_l^2 Q_j^-1) = sigma_l C_j CN(0, I_H).
+    For H = 1, C_j = 1 / sqrt(S_j).
+    """
+    q = waveform_gram(waveforms)
+    return jnp.linalg.cholesky(jnp.linalg.inv(q))
+
+
+def sample_statistic_multi(key: Array, ms: MultiScenario) -> Tuple[Array, Array]:
+    """Draw the eq. 12 statistic U and the noise estimate from their exact joint distribution.
+
+    Equivalent in distribution to ``dpdjax.estimator.dpd_statistic_multi(synthesize_multi(key, ms), ms)``
+    and ``noise_estimate_multi(...)``, at O(HLJM) random numbers (docs/design.md section 2):
+
+        U_h(l, j) = b_lh gamma_l(p_h)(j) + N_h(l, j),
+        (N_1, ..., N_H)(l, j, m) ~ CN(0, sigma_l^2 Q_j^-1),  independent over (l, j, m),
+        sigma_hat_l^2 = R_l / ((K-H) J M),  R_l ~ sigma_l^2 Gamma((K-H) J M, 1),  R independent of U.
+
+    Q_j^-1 = (K Z_vv(j))^-1 conjugated: each row of the paper's U(j) = Z_zv Z_vv^-1 (a row vector
+    over h) has E[N_row^H N_row] = sigma^2 Z_vv(j)^-1 / K. For H = 1 this is exactly
+    :func:`sample_statistic` (same key use, same draws, equal to rounding).
+
+    Returns:
+      (U [H, L, J, M] complex, sigma_hat^2 [L]). Needs every Z_vv(j) invertible (K >= H) and,
+      for the noise estimate, K > H.
+    """
+    H = ms.n_emitters
+    L, J, K, M = ms.n_stations, ms.n_bins, ms.n_snapshots, ms.n_elements
+    k_u, k_r = jax.random.split(key)
+    mean = multi_statistic_mean(ms)  # [H, L, J, M]
+    real_dtype = jnp.real(mean).dtype
+    chol = statistic_noise_factor(ms.waveforms).astype(mean.dtype)  # [J, H, H]
+    ku1, ku2 = jax.random.split(k_u)
+    white = (jax.random.normal(ku1, mean.shape, real_dtype) + 1j * jax.random.normal(ku2, mean.shape, real_dtype))
+    scale = jnp.sqrt(ms.noise_var / 2.0).astype(real_dtype)[None, :, None, None]
+    noise = scale * jnp.einsum("jhg,gljm->hljm", chol, white)
+    dof = max(K - H, 1) * J * M
+    resid = ms.noise_var * jax.random.gamma(k_r, float(dof), (L,), real_dtype)
     return mean + noise, resid / dof
