@@ -5,6 +5,8 @@ Public API (re-exported here):
   physics:   Scenario, World, make_scenario, mean_signal, synthesize
   estimator: dpd_cost, estimate, rmse
   crlb:      crlb (eq. 15), crlb_fim (Slepian-Bangs), fisher_information (closed form), error_bound
+  several emitters: MultiScenario, make_multi_scenario, estimate_multi, fisher_information_multi,
+             error_bounds_multi (docs/design.md section 4a)
 
 Above the physics, one concept per module: env (the multi-agent environment), baselines
 (geometry optimisers), agents (networks, mixer, message, losses), config (TrainConfig, HParams,
@@ -13,13 +15,15 @@ PRESETS), train (rollout, losses, updates), evaluation, runio (run directories),
 design and its equations: docs/design.md.
 """
 
-from dpdjax.crlb import crlb, crlb_closed_form, crlb_fim, error_bound, fisher_information
-from dpdjax.estimator import dpd_cost, dpd_statistic, estimate, rmse
-from dpdjax.physics import Scenario, World, make_scenario, mean_signal, synthesize
+from dpdjax.crlb import (crlb, crlb_closed_form, crlb_fim, error_bound, error_bounds_multi, fisher_information,
+                         fisher_information_multi)
+from dpdjax.estimator import dpd_cost, dpd_statistic, estimate, estimate_multi, rmse
+from dpdjax.physics import MultiScenario, Scenario, World, make_multi_scenario, make_scenario, mean_signal, synthesize
 
 __all__ = [
     "Scenario", "World", "make_scenario", "mean_signal", "synthesize",
     "dpd_cost", "dpd_statistic", "estimate", "rmse",
     "crlb", "crlb_fim", "crlb_closed_form", "fisher_information", "error_bound",
+    "MultiScenario", "make_multi_scenario", "estimate_multi", "fisher_information_multi", "error_bounds_multi",
 ]
 __version__ = "0.1.0"
