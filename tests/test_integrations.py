@@ -100,13 +100,14 @@ def test_jaxmarl_auto_reset_at_t_max(env, rollout):
         expect_t = t % T_MAX  # after step t_max: a fresh episode at t = 0
         assert np.all(np.asarray(s["state"].env_state.env_state.t) == expect_t)
         assert np.all(np.asarray(s["state"].env_state.step) == expect_t)
-    # the state after step t_max is reset(split(key)[1]), as MultiAgentEnv.step draws it
+    # the state after step t_max is reset(split(key)[1]), as MultiAgentEnv.step draws it (two
+    # separately compiled programs: equal up to float32 rounding)
     s = steps[T_MAX - 1]
     fresh_obs, fresh = rollout["reset_fn"](jax.vmap(lambda k: jax.random.split(k)[1])(s["keys"]))
     for x, y in zip(jax.tree.leaves(fresh.env_state), jax.tree.leaves(s["state"].env_state)):
-        np.testing.assert_array_equal(x, y)
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-3)
     for a in env.agents:
-        np.testing.assert_array_equal(fresh_obs[a], s["obs"][a])
+        np.testing.assert_allclose(fresh_obs[a], s["obs"][a], rtol=1e-5, atol=1e-5)
 
 
 def test_jaxmarl_log_wrapper_episode_return(env, rollout):

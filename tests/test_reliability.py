@@ -25,10 +25,14 @@ def _digest(out):
         return json.load(f)["params_digest"]
 
 
+UPDATES = ["--updates", "30"]  # 15 chunks of 2: long enough to be signalled between checkpoints
+
+
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
+    """One uninterrupted run that every test below compares with or copies."""
     out = str(tmp_path_factory.mktemp("ref") / "run")
-    p = _run(["--out", out, "--seed", "5"])
+    p = _run(["--out", out, "--seed", "5"] + UPDATES)
     assert p.returncode == 0, p.stderr[-2000:]
     return out
 
@@ -40,7 +44,7 @@ def _steps(out):
 
 def test_sigkill_then_resume_matches_an_uninterrupted_run(reference, tmp_path):
     out = str(tmp_path / "killed")
-    proc = subprocess.Popen(CMD + ["--out", out, "--seed", "5"], env=ENV, stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen(CMD + ["--out", out, "--seed", "5"] + UPDATES, env=ENV, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     deadline = time.time() + 240
     while time.time() < deadline and not _steps(out):
@@ -49,29 +53,20 @@ def test_sigkill_then_resume_matches_an_uninterrupted_run(reference, tmp_path):
     proc.wait()
     assert _steps(out), "no checkpoint was written before the kill"
     assert not os.path.exists(os.path.join(out, "summary.json"))
-    p = _run(["--out", out, "--seed", "5", "--resume"])
+    p = _run(["--out", out, "--seed", "5", "--resume"] + UPDATES)
     assert p.returncode == 0, p.stderr[-2000:]
     assert _digest(out) == _digest(reference)
     rows = [json.loads(l) for l in open(os.path.join(out, "metrics.jsonl"))]
-    assert [r["update_end"] for r in rows] == [2, 4, 6]
-
-
-@pytest.fixture(scope="module")
-def reference_30(tmp_path_factory):
-    """An uninterrupted run long enough (15 chunks) to be signalled between checkpoints."""
-    out = str(tmp_path_factory.mktemp("ref30") / "run")
-    p = _run(["--out", out, "--seed", "5", "--updates", "30"])
-    assert p.returncode == 0, p.stderr[-2000:]
-    return out
+    assert [r["update_end"] for r in rows] == list(range(2, 31, 2))
 
 
 @pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
-def test_signal_stops_cleanly_and_the_printed_command_resumes(reference_30, tmp_path, sig, status):
+def test_signal_stops_cleanly_and_the_printed_command_resumes(reference, tmp_path, sig, status):
     """A real SIGINT / SIGTERM after the first checkpoint: no traceback, one line naming the
     update, the latest checkpoint and the resume command, exit 128 + signum; running that
     command reproduces the uninterrupted run's parameters."""
     out = str(tmp_path / "signalled")
-    proc = subprocess.Popen(CMD + ["--out", out, "--seed", "5", "--updates", "30"], env=ENV,
+    proc = subprocess.Popen(CMD + ["--out", out, "--seed", "5"] + UPDATES, env=ENV,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 240
     while time.time() < deadline and not _steps(out):
@@ -90,10 +85,13 @@ def test_signal_stops_cleanly_and_the_printed_command_resumes(reference_30, tmp_
     command = line.split("resume with: ")[1]
     words = shlex.split(command)
     assert words[1:3] == ["-m", "dpdjax.train"] and "--resume" in words
+    assert "--updates" in words  # the command repeats every flag that shapes the run
+    if sig == signal.SIGTERM:
+        return  # the resume path is the same for both signals: run it once, for SIGINT
     p = subprocess.run([sys.executable] + words[1:] + ["--no-progress"], env=ENV, capture_output=True, text=True,
                        timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
-    assert _digest(out) == _digest(reference_30)
+    assert _digest(out) == _digest(reference)
 
 
 def test_corrupt_latest_checkpoint_falls_back_to_the_previous(reference, tmp_path):
@@ -106,7 +104,7 @@ def test_corrupt_latest_checkpoint_falls_back_to_the_previous(reference, tmp_pat
         for f in files:
             with open(os.path.join(root, f), "wb") as fh:
                 fh.write(b"garbage")
-    p = _run(["--out", out, "--seed", "5", "--resume"])
+    p = _run(["--out", out, "--seed", "5", "--resume"] + UPDATES)
     assert p.returncode == 0, p.stderr[-2000:]
     assert "unreadable" in p.stderr
     assert _digest(out) == _digest(reference)  # redone from the previous checkpoint, same result
@@ -115,10 +113,10 @@ def test_corrupt_latest_checkpoint_falls_back_to_the_previous(reference, tmp_pat
 def test_resume_with_another_config_is_refused(reference, tmp_path):
     out = str(tmp_path / "other")
     shutil.copytree(reference, out)
-    p = _run(["--out", out, "--seed", "5", "--resume", "--no-comm"])
+    p = _run(["--out", out, "--seed", "5", "--resume", "--no-comm"] + UPDATES)
     assert p.returncode == 2
     assert "another config" in p.stderr and "Traceback" not in p.stderr
-    p = _run(["--out", out, "--seed", "6", "--resume"])
+    p = _run(["--out", out, "--seed", "6", "--resume"] + UPDATES)
     assert p.returncode == 2 and "seed" in p.stderr
 
 
@@ -139,7 +137,7 @@ def test_all_checkpoints_corrupt_is_a_clear_error(reference, tmp_path, capsys):
                 with open(os.path.join(root, f), "wb") as fh:
                     fh.write(b"garbage")
     with pytest.warns(UserWarning, match="unreadable"):
-        assert train_main(["--preset", "test", "--out", out, "--seed", "5", "--resume", "--no-progress"]) == 2
+        assert train_main(["--preset", "test", "--out", out, "--seed", "5", "--resume", "--no-progress"] + UPDATES) == 2
     err = capsys.readouterr().err
     assert "no readable checkpoint" in err
 
@@ -165,8 +163,8 @@ def test_hparams_are_recorded_and_guard_resume(reference, tmp_path):
     from dpdjax.errors import UsageError
     from dpdjax.runio import load_run
     _, runner, meta = load_run(reference)
-    assert meta["hparams"] == PRESETS["test"].hparams and int(runner.update) == 6
+    assert meta["hparams"] == PRESETS["test"].hparams and int(runner.update) == 30
     out = str(tmp_path / "hp")
     shutil.copytree(reference, out)
     with pytest.raises(UsageError, match="hparams"):
-        run(Args(out=out, preset="test", seed=5, resume=True, progress=False), hparams=HParams(lr=5e-4))
+        run(Args(out=out, preset="test", seed=5, resume=True, progress=False, updates=30), hparams=HParams(lr=5e-4))

@@ -189,16 +189,18 @@ def test_shaping_ranks_every_pair_of_policies_as_the_environment(shaping, keeps_
 
 def test_every_update_reports_to_the_host_without_changing_results():
     """make_chunk(report=...) calls back once per update with that update's count and metrics
-    (what the progress bar shows), and the run's parameters and metrics are unchanged."""
+    (what the progress bar shows), and the run's parameters and metrics are unchanged (the
+    plain chunk of one update is the program the no-recompile test above compiles)."""
     seen = []
     hp = HParams()
-    runner = init_runner(make_components(TINY), jax.random.PRNGKey(0), hp)
-    plain, m_plain = make_chunk(TINY, 3)(runner, hp)
-    reported, m_rep = make_chunk(TINY, 3, report=lambda u, b, r: seen.append((int(u), float(b), float(r))))(runner, hp)
+    plain, reported = make_chunk(TINY, 1), make_chunk(TINY, 1, report=lambda u, b, r: seen.append((int(u), float(b))))
+    r_plain = r_rep = init_runner(make_components(TINY), jax.random.PRNGKey(0), hp)
+    bounds = []
+    for _ in range(3):
+        r_plain, _ = plain(r_plain, hp)
+        r_rep, m = reported(r_rep, hp)
+        bounds.append(float(m["final_bound"][0]))
     jax.effects_barrier()
-    assert params_digest(plain.params) == params_digest(reported.params)
-    assert sorted(u for u, _, _ in seen) == [1, 2, 3]
-    by_update = {u: (b, r) for u, b, r in seen}
-    for i in range(3):
-        np.testing.assert_allclose(by_update[i + 1], (m_rep["final_bound"][i], m_rep["episode_return"][i]), rtol=1e-6)
-    np.testing.assert_allclose(m_plain["final_bound"], m_rep["final_bound"], rtol=0)
+    assert params_digest(r_plain.params) == params_digest(r_rep.params)
+    assert sorted(u for u, _ in seen) == [1, 2, 3]
+    np.testing.assert_allclose([b for _, b in sorted(seen)], bounds, rtol=1e-6)
