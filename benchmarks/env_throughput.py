@@ -17,9 +17,9 @@ import time
 
 import jax
 
+from dpdjax.cliutil import OneLineParser, ranged, run_command
 from dpdjax.env import EnvConfig, LocationEnv, random_rollout
 from dpdjax.timing import best_of
-from dpdjax.cliutil import OneLineParser, ranged, run_command
 
 
 def rollout_program(n_envs: int, steps: int):

@@ -50,6 +50,7 @@ import scipy
 
 from benchmarks import numpy_reference as ref
 from benchmarks.env_throughput import rollout_program
+from dpdjax.cliutil import OneLineParser, ranged, run_command
 from dpdjax.config import PRESETS, HParams, TrainConfig
 from dpdjax.crlb import crlb, error_bound
 from dpdjax.env import EnvConfig, LocationEnv
@@ -58,7 +59,6 @@ from dpdjax.physics import World, synthesize
 from dpdjax.runio import atomic_write_json
 from dpdjax.timing import best_of
 from dpdjax.train import init_runner, make_chunk, make_components
-from dpdjax.cliutil import OneLineParser, ranged, run_command
 
 GROUPS = ("crlb", "dpd", "env", "train")
 DEFAULT_OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results.json")

@@ -18,8 +18,8 @@ import subprocess
 import sys
 import time
 
-from dpdjax.runio import atomic_write_json
 from dpdjax.cliutil import OneLineParser, ranged, run_command
+from dpdjax.runio import atomic_write_json
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # The child measures with benchmarks.train_throughput (run from the repository root).

@@ -29,10 +29,10 @@ from pathlib import Path
 import numpy as np
 
 from dpdjax.baselines.suite import SuiteResult, run_suite
+from dpdjax.cliutil import run_command
 from dpdjax.evaluation import CLUMP_M, heldout_worlds, min_separation, repeat_worlds
 from dpdjax.plotting import new_figure
 from dpdjax.runio import atomic_write_json, atomic_write_text
-from dpdjax.cliutil import run_command
 from experiments import cli
 from experiments.rollouts import default_worlds, evaluate_run
 from experiments.runs import VARIANT_LABELS, VARIANTS

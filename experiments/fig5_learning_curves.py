@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+from dpdjax.cliutil import run_command
 from dpdjax.plotting import new_figure
 from dpdjax.runio import atomic_write_json
-from dpdjax.cliutil import run_command
 from experiments import cli, stats
 from experiments.runs import VARIANT_LABELS
 

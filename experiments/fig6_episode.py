@@ -29,12 +29,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dpdjax.cliutil import run_command
 from dpdjax.estimator import squared_errors
 from dpdjax.physics import World
 from dpdjax.plotting import new_figure
 from dpdjax.runio import atomic_write_json
 from dpdjax.timing import timed
-from dpdjax.cliutil import run_command
 from experiments import cli
 from experiments.presets import ExperimentPreset
 from experiments.rollouts import agent_values, default_worlds, evaluate_run

@@ -27,10 +27,10 @@ import numpy as np
 
 from dpdjax.baselines import bound_of
 from dpdjax.baselines.suite import METHODS, SuiteResult, run_suite
+from dpdjax.cliutil import run_command
 from dpdjax.physics import World
 from dpdjax.plotting import new_figure, plot_map
 from dpdjax.runio import atomic_write_json
-from dpdjax.cliutil import run_command
 from experiments import cli
 from experiments.rollouts import default_worlds, evaluate_run
 from experiments.runs import VARIANT_LABELS

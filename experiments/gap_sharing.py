@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
+from dpdjax.cliutil import OneLineParser, ranged, run_command
 from dpdjax.evaluation import CLUMP_M, evaluate, min_separation
 from dpdjax.runio import atomic_write_json, atomic_write_text, read_run
-from dpdjax.cliutil import OneLineParser, ranged, run_command
 
 NAME = "gap_sharing"
 
