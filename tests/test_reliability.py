@@ -47,9 +47,9 @@ def test_sigkill_then_resume_matches_an_uninterrupted_run(reference, tmp_path):
     proc = subprocess.Popen(CMD + ["--out", out, "--seed", "5"] + UPDATES, env=ENV, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     deadline = time.time() + 240
-    while time.time() < deadline and not _steps(out):
+    while time.time() < deadline and max(_steps(out), default=0) < 20:
         time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)  # mid-run: after the first chunk's checkpoint
+    proc.send_signal(signal.SIGKILL)  # mid-run: after the checkpoint of update 20 (of 30)
     proc.wait()
     assert _steps(out), "no checkpoint was written before the kill"
     assert not os.path.exists(os.path.join(out, "summary.json"))
@@ -62,14 +62,15 @@ def test_sigkill_then_resume_matches_an_uninterrupted_run(reference, tmp_path):
 
 @pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_signal_stops_cleanly_and_the_printed_command_resumes(reference, tmp_path, sig, status):
-    """A real SIGINT / SIGTERM after the first checkpoint: no traceback, one line naming the
+    """A real SIGINT / SIGTERM between checkpoints: no traceback, one line naming the
     update, the latest checkpoint and the resume command, exit 128 + signum; running that
     command reproduces the uninterrupted run's parameters."""
     out = str(tmp_path / "signalled")
     proc = subprocess.Popen(CMD + ["--out", out, "--seed", "5"] + UPDATES, env=ENV,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 240
-    while time.time() < deadline and not _steps(out):
+    first = 20 if sig == signal.SIGINT else 2  # SIGINT late (a short resume), SIGTERM at the first checkpoint
+    while time.time() < deadline and max(_steps(out), default=0) < first:
         time.sleep(0.02)
     proc.send_signal(sig)
     stdout, stderr = proc.communicate(timeout=120)
