@@ -111,21 +111,25 @@ def test_corrupt_latest_checkpoint_falls_back_to_the_previous(reference, tmp_pat
     assert _digest(out) == _digest(reference)  # redone from the previous checkpoint, same result
 
 
-def test_resume_with_another_config_is_refused(reference, tmp_path):
+def test_resume_with_another_config_is_refused(reference, tmp_path, capsys):
+    """In process (the refusal comes before any compilation): one line, status 2."""
+    from dpdjax.cli import train_main
     out = str(tmp_path / "other")
     shutil.copytree(reference, out)
-    p = _run(["--out", out, "--seed", "5", "--resume", "--no-comm"] + UPDATES)
-    assert p.returncode == 2
-    assert "another config" in p.stderr and "Traceback" not in p.stderr
-    p = _run(["--out", out, "--seed", "6", "--resume"] + UPDATES)
-    assert p.returncode == 2 and "seed" in p.stderr
+    base = ["--preset", "test", "--out", out, "--resume", "--no-progress"] + UPDATES
+    assert train_main(base + ["--seed", "5", "--no-comm"]) == 2
+    err = capsys.readouterr().err
+    assert "another config" in err and "Traceback" not in err
+    assert train_main(base + ["--seed", "6"]) == 2 and "seed" in capsys.readouterr().err
 
 
-def test_no_checkpoint_to_resume_is_a_clear_error(tmp_path):
+def test_no_checkpoint_to_resume_is_a_clear_error(tmp_path, capsys):
+    from dpdjax.cli import train_main
     out = str(tmp_path / "empty")
     os.makedirs(out)
-    p = _run(["--out", out, "--resume"])
-    assert p.returncode == 2 and "nothing to resume" in p.stderr and "Traceback" not in p.stderr
+    assert train_main(["--preset", "test", "--out", out, "--resume", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "nothing to resume" in err and "Traceback" not in err
 
 
 def test_all_checkpoints_corrupt_is_a_clear_error(reference, tmp_path, capsys):
