@@ -11,7 +11,7 @@ import contextlib
 import dataclasses
 import os
 import time
-from typing import Callable, Optional
+from typing import Optional
 
 import jax
 import numpy as np
@@ -92,8 +92,7 @@ def _check_directory(out: str, cfg_json: dict, resume: bool) -> None:
 
 
 def train_run(out: str, config: TrainConfig, hparams: HParams, *, preset: str, seed: int, resume: bool = False,
-              progress: bool = True, n_devices: Optional[int] = None, guard: Optional[Guard] = None,
-              on_chunk: Optional[Callable[[dict], None]] = None) -> dict:
+              progress: bool = True, n_devices: Optional[int] = None, guard: Optional[Guard] = None) -> dict:
     """Train ``config`` with ``hparams`` from ``PRNGKey(seed)`` into the directory ``out`` and
     return the summary (also written to ``out/summary.json``).
 
@@ -108,7 +107,6 @@ def train_run(out: str, config: TrainConfig, hparams: HParams, *, preset: str, s
       guard: a :class:`~dpdjax.signals.Guard` of the caller's :func:`~dpdjax.signals.interruptible`
         block: checkpoint writes are then never cut, and a signal raises :class:`Stopped`
         naming the last checkpoint.
-      on_chunk: called with each chunk's metrics row (after its checkpoint is written).
     """
     n_dev = jax.device_count() if n_devices is None else n_devices
     if not 1 <= n_dev <= jax.device_count():
@@ -130,7 +128,7 @@ def train_run(out: str, config: TrainConfig, hparams: HParams, *, preset: str, s
     try:
         return _train_and_evaluate(out, config, hparams, preset=preset, seed=seed, runner=runner, rows=rows,
                                    manager=manager, mesh=mesh, n_dev=n_dev, primary=primary, progress=progress,
-                                   guard=guard, on_chunk=on_chunk, cfg_json=cfg_json)
+                                   guard=guard, cfg_json=cfg_json)
     except Interrupted as e:
         manager.reload()
         latest = manager.latest_step()
@@ -139,7 +137,7 @@ def train_run(out: str, config: TrainConfig, hparams: HParams, *, preset: str, s
 
 
 def _train_and_evaluate(out, config, hparams, *, preset, seed, runner, rows, manager, mesh, n_dev, primary, progress,
-                        guard, on_chunk, cfg_json) -> dict:
+                        guard, cfg_json) -> dict:
     metrics_path = os.path.join(out, METRICS_FILE)
     start_update = int(runner.update)
     bar = Progress(config, start_update, f"{preset}{'' if config.comm else ' (naive)'}") if progress else None
@@ -172,8 +170,6 @@ def _train_and_evaluate(out, config, hparams, *, preset, seed, runner, rows, man
                 save_checkpoint(manager, n_done, runner)
             if bar is not None:
                 bar.on_chunk(n_done)
-            if on_chunk is not None:
-                on_chunk(row)
     finally:
         if bar is not None:
             bar.close()
