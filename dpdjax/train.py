@@ -395,11 +395,18 @@ def update_step(parts: Components, runner: RunnerState, hp: HParams) -> Tuple[Ru
 
 
 def init_runner(parts: Components, key: Array, hp: HParams) -> RunnerState:
-    """Fresh parameters and optimiser state; the runner's key chain starts from ``key``."""
-    k_params, k_run = jax.random.split(key)
-    params = init_params(parts, k_params)
-    return RunnerState(params=params, opt_state=make_optimizer(hp).init(params), key=k_run,
-                       update=jnp.zeros((), jnp.int32))
+    """Fresh parameters and optimiser state; the runner's key chain starts from ``key``.
+
+    One compiled program (the same values as running the initialisers op by op, a few
+    seconds less at every start: eager flax initialisation compiles each operation alone).
+    """
+    def init(key):
+        k_params, k_run = jax.random.split(key)
+        params = init_params(parts, k_params)
+        return RunnerState(params=params, opt_state=make_optimizer(hp).init(params), key=k_run,
+                           update=jnp.zeros((), jnp.int32))
+
+    return jax.jit(init)(key)
 
 
 REPORTED = ("final_bound", "episode_return")  # the metrics an update reports to the host as it ends

@@ -16,6 +16,11 @@ optimiser keys (the circle rule with n_static ring phases). Held-out maps: n_sta
 starts_per_map starts each, baselines once per map; the ratio to the oracle is taken per map.
 Each std says what it is over (``std_over``) and lists those values (``values``).
 
+Claim (iii), per world (``claim_iii``): the fraction of final stations in low-SNR regions, with
+standard errors over seeds (agents, default map), optimiser keys (baselines, default map) or
+maps (held-out), and on the held-out maps the agents' difference to GA, PSO and the oracle
+paired by map.
+
 Writes DIR/compare_methods.json, DIR/compare_methods.md (the tables) and DIR/compare_methods.png.
 """
 
@@ -33,7 +38,7 @@ from dpdjax.cliutil import run_command
 from dpdjax.evaluation import CLUMP_M, heldout_worlds, min_separation, repeat_worlds
 from dpdjax.plotting import new_figure
 from dpdjax.runio import atomic_write_json, atomic_write_text
-from experiments import cli
+from experiments import cli, stats
 from experiments.rollouts import default_worlds, evaluate_run
 from experiments.runs import VARIANT_LABELS, VARIANTS
 from experiments.stats import final_mean
@@ -52,17 +57,46 @@ def agent_rows(preset, runs, worlds, n_maps):
             greedy, rand, c_s, r_s = evaluate_run(preset, r, worlds)
             b = np.asarray(greedy.bounds[-1], np.float64).reshape(n_maps, -1)  # [maps, starts]
             per_seed.append(b)
-            low.append(np.asarray(greedy.in_low_snr[-1]).mean())
+            low.append(np.asarray(greedy.in_low_snr[-1], np.float64).reshape(n_maps, -1).mean(1))  # [maps]
             shared.append((min_separation(np.asarray(greedy.stations[-1])) < CLUMP_M).mean())
             walls.append(dict(evaluate_compile=c_s, evaluate=r_s, train=r.train_wall_s))
             if not extra:
                 extra["random policy (same starts)"] = np.asarray(rand.bounds[-1], np.float64).reshape(n_maps, -1)
                 extra["start geometry"] = np.asarray(greedy.prev_bounds[0], np.float64).reshape(n_maps, -1)
                 extra["_low"] = {"random policy (same starts)": float(np.asarray(rand.in_low_snr[-1]).mean())}
-        rows[variant] = dict(bounds=np.stack(per_seed), in_low=float(np.mean(low)), walls=walls,
+        rows[variant] = dict(bounds=np.stack(per_seed), in_low=float(np.mean(low)), low=np.stack(low), walls=walls,
                              seeds=[r.seed for r in rs], shared=float(np.mean(shared)),
                              shared_per_seed=[float(x) for x in shared])
     return rows, extra
+
+
+CLAIM_III_METHODS = ("GA (empirical)", "PSO (empirical)", ORACLE)
+
+
+def claim_iii(agents: dict, static: dict, heldout: bool) -> dict:
+    """Claim (iii): the fraction of final stations in low-SNR regions (noise rise > 3 dB).
+
+    Default map: agents per seed (mean and standard error over seeds), baselines per optimiser
+    key (over keys). Held-out maps: per map (agents: mean over seeds, starts and stations), and
+    the agents' difference to each baseline paired by map (:func:`experiments.stats.paired`).
+    """
+    out = {}
+    for v, a in agents.items():
+        per_seed_map = a["low"]  # [seeds, maps]
+        unit = per_seed_map.mean(0) if heldout else per_seed_map.mean(1)
+        out[VARIANT_LABELS[v]] = dict(stats.mean_se(unit), unit="map" if heldout else "seed", values=unit.tolist())
+    for name in CLAIM_III_METHODS:
+        per = static[name].in_low_snr.reshape(static[name].in_low_snr.shape[0], -1).mean(1).astype(np.float64)
+        out[name] = dict(stats.mean_se(per), unit="map" if heldout else "optimiser key", values=per.tolist())
+    result = dict(fractions=out)
+    if heldout:
+        result["paired_by_map"] = {
+            f"{VARIANT_LABELS[v]} - {name}": stats.paired(agents[v]["low"].mean(0), out[name]["values"])
+            for v in agents for name in CLAIM_III_METHODS}
+    result["definition"] = ("fraction of the final stations whose noise rise exceeds 3 dB; held-out: per map, "
+                            "paired differences over maps; default map: mean and s.e. over seeds (agents) or "
+                            "optimiser keys (baselines)")
+    return result
 
 
 def summarise_agents(b: np.ndarray, oracle_per_map: np.ndarray, heldout: bool, *, policy: bool = True) -> dict:
@@ -190,7 +224,8 @@ def main(argv=None) -> dict:
             row["in_low_snr"] = extra["_low"].get(name)
             rows[name] = row
         results[world_name] = dict(n_maps=n_maps, starts_per_map=starts, rows=rows,
-                                   oracle_bound_m=oracle_per_map.tolist())
+                                   oracle_bound_m=oracle_per_map.tolist(),
+                                   claim_iii=claim_iii(agents, static, heldout))
         tables[world_name] = rows
     md = "".join(table(f"{k} ({preset.name} preset)", v) for k, v in tables.items())
     md += ("\nwall (s): agents: training wall per seed (quick preset: the vmapped batch of seeds, compile "
@@ -202,6 +237,17 @@ def main(argv=None) -> dict:
         lam = f"{m['ib_lambda']:g}" if VARIANTS[v][0] else "- (no message)"
         md += (f"| {m['label']} | {lam} | {m['seeds']} | {m['message_bits']:.3f} | "
                f"{m['message_active_dims']:.1f} (of {m['message_dim']}) | {m['ib_loss_final']:.4f} |\n")
+    md += "\n### claim (iii): final stations in low-SNR regions (noise rise > 3 dB)\n\n"
+    md += "| world | method | fraction, mean | s.e. | over |\n| --- | --- | --- | --- | --- |\n"
+    for world_name, w in results.items():
+        for name, f in w["claim_iii"]["fractions"].items():
+            md += f"| {world_name} | {name} | {f['mean']:.3f} | {f['se']:.3f} | {f['n']} {f['unit']}s |\n"
+    paired_rows = results["held-out random maps"]["claim_iii"]["paired_by_map"]
+    md += "\n| held-out maps, paired by map | difference | s.e. | t | p |\n| --- | --- | --- | --- | --- |\n"
+    for name, d in paired_rows.items():
+        t = "" if d["t"] is None else f"{d['t']:.2f}"
+        p = "" if d["p"] is None else f"{d['p']:.3g}"
+        md += f"| {name} | {d['difference']:+.3f} | {d['standard_error']:.3f} | {t} | {p} |\n"
     result = dict(meta=cli.meta(preset, seeds_used=list(seeds)), worlds=results, messages=messages,
                   wall_s=time.perf_counter() - t0)
     atomic_write_text(out / f"{NAME}.md", md)

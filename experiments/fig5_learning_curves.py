@@ -10,8 +10,10 @@ Writes DIR/fig5_learning_curves.png (top: average episode return per update, mea
 band, min/max dashed, over seeds; middle: final-step bound; bottom: L_IB of the agents with
 messages) and DIR/fig5_learning_curves.json. The return is the environment's unshaped
 sum_t -log10(B_t / 1 m) of the training (sampled) episodes. Claim (i), "messages > naive", is
-the difference of the final returns (mean over the last 10% of updates, per seed) with its
-standard error over seeds.
+tested twice, seeds as the unit, by Welch's t-test (:func:`experiments.stats.welch`):
+``claim_i`` on the training rollouts (final return: mean over the last 10% of updates, sampled
+actions and messages), ``claim_i_greedy`` on the greedy policy (final-step bound of the fixed
+evaluation episodes, the run's summary.json or the same evaluation redone).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from dpdjax.cliutil import run_command
 from dpdjax.plotting import new_figure
 from dpdjax.runio import atomic_write_json
 from experiments import cli, stats
+from experiments.rollouts import default_worlds, evaluate_run
 from experiments.runs import VARIANT_LABELS
 
 NAME = "fig5_learning_curves"
@@ -48,6 +51,28 @@ def claim_messages_beat_naive(final_comm: np.ndarray, final_naive: np.ndarray) -
                 messages_better=bool(d > 0), messages_better_by_2se=bool(d > 2 * se),
                 definition="mean over seeds of the final return (mean over the last 10% of updates), "
                            "comm minus naive; standard error sqrt(s_c^2/n_c + s_n^2/n_n), ddof=1")
+
+
+def greedy_final_bounds(preset, runs) -> np.ndarray:
+    """Per seed: the greedy policy's mean final-step bound (m) over the fixed evaluation episodes
+    of the default map (the summary's ``final_bound_m`` where the run has one)."""
+    out = []
+    for r in runs:
+        if r.summary and "final_bound_m" in r.summary:
+            out.append(float(r.summary["final_bound_m"]))
+        else:
+            greedy, _, _, _ = evaluate_run(preset, r, default_worlds(r.config.eval_episodes))
+            out.append(float(np.asarray(greedy.bounds[-1], np.float64).mean()))
+    return np.array(out)
+
+
+def verdict(w: dict, what: str) -> str:
+    """One line: the difference, its standard error, Welch's t, df and p, and the verdict at 5%."""
+    if w["p"] is None:
+        return f"{what}: {w['difference']:+.4g} (no spread: no test)"
+    sig = "significant" if w["significant"] else "NOT significant"
+    return (f"{what}: {w['difference']:+.4g} ± {w['standard_error']:.2g} (s.e.), Welch t = {w['t']:.2f}, "
+            f"df = {w['df']:.1f}, p = {w['p']:.3f}: {sig} at 5% (n = {w['n_a']} + {w['n_b']} seeds)")
 
 
 def plot(path: Path, x: np.ndarray, series: dict, title: str) -> None:
@@ -98,6 +123,7 @@ def main(argv=None) -> dict:
             train_wall_s=[r.train_wall_s for r in rs], sources=[r.source for r in rs],
             curves={k: dict(mean=s[k].mean(0).tolist(), std=s[k].std(0).tolist(), min=s[k].min(0).tolist(),
                             max=s[k].max(0).tolist()) for k in keys})
+    greedy = {v: greedy_final_bounds(preset, rs) for v, rs in runs.items()}
     ib = series["comm"]["ib_loss"]
     k = max(1, n_updates // 10)
     result = dict(
@@ -107,7 +133,15 @@ def main(argv=None) -> dict:
         final_fraction=stats.FINAL_FRACTION,
         std_definition="std over seeds (ddof=1 in summaries; the curves' bands use ddof=0)",
         variants=per_variant,
-        claim_i=claim_messages_beat_naive(final["comm"], final["naive"]),
+        claim_i=dict(claim_messages_beat_naive(final["comm"], final["naive"]),
+                     welch=stats.welch(final["comm"], final["naive"]),
+                     measured_on="training rollouts (sampled actions and messages): per seed, the mean "
+                                 "episode return over the last 10% of updates"),
+        claim_i_greedy=dict(welch=stats.welch(greedy["comm"], greedy["naive"]),
+                            per_seed={v: g.tolist() for v, g in greedy.items()},
+                            measured_on=f"greedy policy: per seed, the mean final-step bound (m) over the "
+                                        f"{preset.train.eval_episodes} fixed evaluation episodes of the default map; "
+                                        f"difference comm - naive (negative: messages better)"),
         ib_loss_first_10pct=float(ib[:, :k].mean()), ib_loss_last_10pct=float(ib[:, -k:].mean()),
         wall_s=time.perf_counter() - t0,
     )
@@ -120,6 +154,8 @@ def main(argv=None) -> dict:
           f"{per_variant['naive']['final_return']['std']:.2f} (std over {len(seeds)} seeds)")
     print(f"claim (i) messages - naive = {c['difference']:+.2f} ± {c['standard_error']:.2f} (s.e.): "
           f"messages better: {c['messages_better']}, by > 2 s.e.: {c['messages_better_by_2se']}")
+    print(verdict(c["welch"], "claim (i), training rollouts: final return, messages - naive"))
+    print(verdict(result["claim_i_greedy"]["welch"], "claim (i), greedy policy: final bound (m), messages - naive"))
     print(f"IB loss: first 10% {result['ib_loss_first_10pct']:.4f} -> last 10% {result['ib_loss_last_10pct']:.4f}")
     print(f"wrote {out / (NAME + '.png')} and {NAME}.json ({result['wall_s']:.1f} s)")
     return result

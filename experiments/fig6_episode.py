@@ -12,8 +12,15 @@ realisations per step). Averaged over episodes as root mean squares, sqrt(mean_e
 sqrt(mean_e MSE) (B^2 bounds the mean squared error). Agent values
 V_i = sum_a pi_i(a) Q_i(a) come from re-running the networks over the trajectory.
 
-Claim (ii): RMSE / bound over the final 10 steps, sqrt(sum MSE / sum B^2) over those steps and
-the episodes (1 = an efficient estimator at the learned geometry).
+Claim (ii): RMSE / bound, sqrt(sum MSE / sum B^2) over a set of (episode, step) pairs (1 = an
+efficient estimator at the geometry). ``claim_ii`` is that of the figure's episodes (one seed)
+over their final 10 steps. ``claim_ii_all_seeds`` measures it with seeds as the unit: every seed
+of the agents with messages, ``claim_ii_episodes`` greedy episodes each, every step from the
+first to the last, ``claim_ii_n_est`` DPD realisations per step; per seed over all steps, the
+first and the final 10 steps, the low-SNR steps (some station in a low-SNR region: noise rise
+> 3 dB) and the clear steps apart; then mean and standard error over seeds. A ratio near 1 at
+every step says the estimator is efficient wherever the agents go; it does not by itself say
+that the learned geometry brought it about.
 
 Writes DIR/fig6_episode.png and DIR/fig6_episode.json.
 """
@@ -35,20 +42,22 @@ from dpdjax.physics import World
 from dpdjax.plotting import new_figure
 from dpdjax.runio import atomic_write_json
 from dpdjax.timing import timed
-from experiments import cli
+from experiments import cli, stats
 from experiments.presets import ExperimentPreset
 from experiments.rollouts import agent_values, default_worlds, evaluate_run
 
 NAME = "fig6_episode"
 FINAL_STEPS = 10
 RMSE_SEED = 28  # noise realisations of the eq. 28 Monte-Carlo RMSE: fold_in(PRNGKey(28), episode)
+CLAIM_II_SEED = 29  # claim (ii) over seeds: fold_in(PRNGKey(29), training seed)
 
 
-def step_squared_errors(preset: ExperimentPreset, stations: np.ndarray, key) -> tuple:
-    """||p_hat - p||^2 of n_est DPD estimates at each geometry.  stations [T, L, 2] -> [T, n_est] m^2."""
+def step_squared_errors(preset: ExperimentPreset, stations: np.ndarray, key, n_est: int | None = None) -> tuple:
+    """||p_hat - p||^2 of n_est (default ``preset.n_est``) DPD estimates at each geometry.
+    stations [T, L, 2] -> ([T, n_est] m^2, compile_s, run_s)."""
     world = World.default()
     h = world.half_extent
-    n = preset.n_est
+    n = preset.n_est if n_est is None else n_est
 
     def fn(stations, key):
         keys = jax.random.split(key, stations.shape[0])
@@ -56,6 +65,52 @@ def step_squared_errors(preset: ExperimentPreset, stations: np.ndarray, key) -> 
                            (stations, keys))
 
     return timed(("dpd_mse", n), fn, (jnp.asarray(stations), key), fast=preset.fast_compile)
+
+
+def ratio_sets(sq_mean: np.ndarray, bounds: np.ndarray, low_step: np.ndarray, k: int) -> dict:
+    """sqrt(sum MSE / sum B^2) over the (step, episode) sets of claim (ii), with their sizes.
+
+    sq_mean: [T, E] mean squared DPD error per step and episode (m^2); bounds: [T, E] B_t (m);
+    low_step: [T, E] bool, some station in a low-SNR region at that step; k: first / final steps.
+    """
+    b2 = bounds ** 2
+    first, final = np.zeros_like(low_step), np.zeros_like(low_step)
+    first[:k], final[-k:] = True, True
+    sets = dict(all=np.ones_like(low_step), first_steps=first, final_steps=final, low_snr_steps=low_step,
+                clear_steps=~low_step)
+    out = {}
+    for name, m in sets.items():
+        out[name] = float(np.sqrt(sq_mean[m].sum() / b2[m].sum())) if m.any() else None
+        out[f"n_{name}"] = int(m.sum())
+    return out
+
+
+def claim_ii_over_seeds(preset: ExperimentPreset, runs) -> dict:
+    """Claim (ii) with seeds as the unit (module docstring): per-seed ratios and their mean and
+    standard error over seeds."""
+    E, n = preset.claim_ii_episodes, preset.claim_ii_n_est
+    per_seed, walls = [], dict(evaluate=0.0, dpd_mse=0.0)
+    for run in runs:
+        greedy, _, c, r = evaluate_run(preset, run, default_worlds(run.config.eval_episodes))
+        walls["evaluate"] += c + r
+        stations = np.asarray(greedy.stations[:, :E])  # [T, E, L, 2]
+        T = stations.shape[0]
+        key = jax.random.fold_in(jax.random.PRNGKey(CLAIM_II_SEED), run.seed)
+        sq, c, r = step_squared_errors(preset, stations.reshape((T * E,) + stations.shape[2:]), key, n)
+        walls["dpd_mse"] += c + r
+        sq_mean = np.asarray(sq, np.float64).reshape(T, E, n).mean(-1)
+        low_step = np.asarray(greedy.in_low_snr[:, :E]).any(-1)
+        per_seed.append(dict(seed=run.seed, **ratio_sets(sq_mean, np.asarray(greedy.bounds[:, :E], np.float64),
+                                                         low_step, min(FINAL_STEPS, T))))
+    summary = {name: stats.mean_se([p[name] for p in per_seed if p[name] is not None])
+               for name in ("all", "first_steps", "final_steps", "low_snr_steps", "clear_steps")
+               if any(p[name] is not None for p in per_seed)}
+    return dict(per_seed=per_seed, over_seeds=summary, seeds=[r.seed for r in runs], episodes_per_seed=E,
+                n_est=n, final_steps=min(FINAL_STEPS, T), rmse_seed=CLAIM_II_SEED,
+                definition="per seed: sqrt(sum of squared DPD errors / (n_est * sum of B^2)) over the set's "
+                           "(step, episode) pairs; over_seeds: mean and standard error (ddof=1) over seeds; "
+                           "low_snr_steps: some station's noise rise > 3 dB after that step",
+                wall_s=walls)
 
 
 def plot(path: Path, steps, bound_rms, rmse_rms, shown: dict, title: str) -> None:
@@ -145,6 +200,7 @@ def main(argv=None) -> dict:
                            note="pooled over agents, steps and episodes; low-SNR steps are mostly early "
                                 "(far from the emitter), so this mixes the region's effect with time; window_mean_clear is the "
                                 "mean over clear station-steps within the first window_steps steps"),
+        claim_ii_all_seeds=claim_ii_over_seeds(preset, setup.trained("comm", preset.seeds)),
         shown_episode=shown_e,
         wall_s=dict(evaluate_compile=c_eval, evaluate=r_eval, dpd_mse_compile=c_mse, dpd_mse=r_mse,
                     total=time.perf_counter() - t0),
@@ -160,6 +216,10 @@ def main(argv=None) -> dict:
     print(f"claim (ii) RMSE / bound over the final {k} steps: {ratio_final:.3f} "
           f"(Monte-Carlo s.e. ~{c['monte_carlo_relative_se']:.3f}; first {k} steps: "
           f"{c['rmse_over_bound_first_steps']:.3f})")
+    a = result["claim_ii_all_seeds"]
+    parts = [f"{name} {v['mean']:.3f} ± {v['se']:.3f}" for name, v in a["over_seeds"].items()]
+    print(f"claim (ii) over {len(a['seeds'])} seeds x {a['episodes_per_seed']} episodes x every step "
+          f"(mean ± s.e. over seeds): " + "; ".join(parts))
     print(f"wrote {out / (NAME + '.png')} and {NAME}.json ({result['wall_s']['total']:.1f} s)")
     return result
 

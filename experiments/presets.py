@@ -36,6 +36,9 @@ class ExperimentPreset:
         train.eval_episodes, so held-out and default-map evaluations share a compile).
       episodes: greedy episodes of Fig. 6 (the first ones of the fixed evaluation starts).
       n_est: DPD realisations per step for the eq. 28 RMSE of Fig. 6.
+      claim_ii_episodes: greedy episodes per seed of claim (ii) (every seed of the agents with
+        messages, every step; the first ones of the fixed evaluation starts).
+      claim_ii_n_est: DPD realisations per step and episode of claim (ii).
     """
 
     name: str
@@ -47,10 +50,15 @@ class ExperimentPreset:
     starts_per_map: int
     episodes: int
     n_est: int
+    claim_ii_episodes: int
+    claim_ii_n_est: int
 
     def __post_init__(self):
         if self.training not in PRESETS:
             raise ValueError(f"training: must be one of {sorted(PRESETS)}, got {self.training!r}")
+        if not 1 <= self.claim_ii_episodes <= self.train.eval_episodes:
+            raise ValueError(f"claim_ii_episodes: must be in [1, eval_episodes = {self.train.eval_episodes}], "
+                             f"got {self.claim_ii_episodes}")
         if self.n_static * self.starts_per_map != self.train.eval_episodes:
             raise ValueError(f"n_static * starts_per_map must equal eval_episodes = {self.train.eval_episodes}")
 
@@ -68,7 +76,9 @@ class ExperimentPreset:
 EXPERIMENT_PRESETS: Dict[str, ExperimentPreset] = {p.name: p for p in (
     ExperimentPreset(name="quick", training="quick", seeds=(0, 1, 2), fast_compile=True,
                      static=SuiteBudget(n_starts=8, steps=60, population=16, generations=20, n_random=64),
-                     n_static=4, starts_per_map=4, episodes=2, n_est=100),
+                     n_static=4, starts_per_map=4, episodes=2, n_est=100,
+                     claim_ii_episodes=4, claim_ii_n_est=8),
     ExperimentPreset(name="paper", training="paper", seeds=(0, 1, 2, 3, 4), fast_compile=False,
-                     static=SuiteBudget(), n_static=16, starts_per_map=16, episodes=4, n_est=200),
+                     static=SuiteBudget(), n_static=16, starts_per_map=16, episodes=4, n_est=200,
+                     claim_ii_episodes=64, claim_ii_n_est=16),
 )}

@@ -12,7 +12,8 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".jax_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 # Tests compile many small programs once each: LLVM's optimisation passes cost more than they save
-# here (inherited by the subprocesses the tests start). Results are IEEE arithmetic either way.
+# here (inherited by the subprocesses the tests start). The last bits of results can differ
+# from the default level, so every test compares runs made under these same flags.
 os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0")
 
 import jax  # noqa: E402

@@ -165,6 +165,7 @@ SCRIPT_FLAGS = [
     ("experiments.compare_methods", "--seeds", "4294967296", ["--preset", "quick"]),
     ("experiments.fig6_episode", "--seed", "-3", ["--preset", "quick"]),
     ("experiments.fig7_geometry", "--seed", "99999999999999999999", ["--preset", "quick"]),
+    ("experiments.ablation", "--seeds", "-2", []),
     ("benchmarks.breakdown", "--n-envs", "0", []),
     ("benchmarks.breakdown", "--repeats", "-1", []),
     ("benchmarks.env_throughput", "--n-envs", "0", []),

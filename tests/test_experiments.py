@@ -16,6 +16,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from scipy import stats as scipy_stats
 
 from dpdjax.baselines import bound_of
 from dpdjax.physics import World
@@ -129,6 +130,22 @@ def test_fig6_episode(tmp_path, cache):
     clear = np.abs(noise - 3.0) > 1e-3
     np.testing.assert_array_equal(low[clear], noise[clear] > 3.0)
     assert r["value_summary"]["n_low_station_steps"] == int(low.sum())
+    # Claim (ii) with seeds as the unit: every seed, claim_ii_episodes episodes, every step.
+    a = r["claim_ii_all_seeds"]
+    assert a["seeds"] == list(QUICK.seeds) and [p["seed"] for p in a["per_seed"]] == list(QUICK.seeds)
+    assert a["episodes_per_seed"] == QUICK.claim_ii_episodes and a["n_est"] == QUICK.claim_ii_n_est
+    for p in a["per_seed"]:
+        assert p["n_all"] == T * QUICK.claim_ii_episodes == p["n_low_snr_steps"] + p["n_clear_steps"]
+        assert p["n_first_steps"] == p["n_final_steps"] == k * QUICK.claim_ii_episodes
+        assert 0.25 < p["all"] < 5.0 and 0.25 < p["final_steps"] < 5.0, p
+        assert (p["low_snr_steps"] is None) == (p["n_low_snr_steps"] == 0)
+    # seed 0's first episodes are the figure's: at least the figure's low-SNR steps
+    assert a["per_seed"][0]["n_low_snr_steps"] >= int(low[:, :, :].any(-1).sum())
+    for name, v in a["over_seeds"].items():
+        vals = np.array([p[name] for p in a["per_seed"] if p[name] is not None])
+        np.testing.assert_allclose([v["mean"], v["se"]], [vals.mean(), vals.std(ddof=1) / np.sqrt(vals.size)],
+                                   rtol=1e-9, err_msg=name)
+        assert v["n"] == vals.size
     assert all_finite({k: v for k, v in r.items() if k != "value_summary"})
 
 
@@ -168,6 +185,25 @@ def test_compare_methods(tmp_path, cache):
         assert rows["random placement"]["mean"] > rows[ORACLE]["mean"]
         for key in agents + (ORACLE,):
             assert 0.0 <= rows[key]["shared_position"] <= 1.0, (world, key)
+    # Claim (iii): low-SNR fractions per unit, and the held-out differences paired by map (scipy as reference)
+    for world, heldout in (("default map", False), ("held-out random maps", True)):
+        c3 = r["worlds"][world]["claim_iii"]
+        for name, f in c3["fractions"].items():
+            v = np.asarray(f["values"])
+            assert np.all((0 <= v) & (v <= 1)) and f["mean"] == pytest.approx(v.mean()), (world, name)
+            seeds_of = {"agents with messages": len(QUICK.seeds), "naive agents": len(QUICK.seeds),
+                        "agents with messages, no IB term": 1}
+            assert f["n"] == (QUICK.n_static if heldout or name not in seeds_of else seeds_of[name]), (world, name)
+        if heldout:
+            fr = c3["fractions"]
+            for key, d in c3["paired_by_map"].items():
+                a_name, b_name = key.split(" - ", 1)
+                a, b = np.asarray(fr[a_name]["values"]), np.asarray(fr[b_name]["values"])
+                assert d["difference"] == pytest.approx((a - b).mean()) and d["n"] == QUICK.n_static
+                if d["t"] is not None:
+                    ref = scipy_stats.ttest_rel(a, b)
+                    np.testing.assert_allclose([d["t"], d["p"]], [ref.statistic, ref.pvalue], rtol=1e-8)
+    assert "claim (iii)" in (tmp_path / "compare_methods.md").read_text()
     # Message sizes: the trained runs' own metrics, mean over the last 10% of updates, then seeds.
     m = r["messages"]
     for variant, label in zip(("comm", "naive", "comm_noib"), agents):
@@ -218,9 +254,46 @@ def test_fig5_learning_curves_with_python_m(tmp_path, cache):
     np.testing.assert_allclose(c["standard_error"], se, rtol=1e-9)
     np.testing.assert_allclose(c["t_statistic"], d / se, rtol=1e-9)
     assert c["messages_better"] == bool(d > 0) and c["messages_better_by_2se"] == bool(d > 2 * se)
+    # Welch's test on seeds, for the training rollouts and for the greedy policy (scipy as the reference)
+    ref = scipy_stats.ttest_ind(pc, pn, equal_var=False)
+    np.testing.assert_allclose([c["welch"]["t"], c["welch"]["p"]], [ref.statistic, ref.pvalue], rtol=1e-8)
+    g = r["claim_i_greedy"]
+    gc, gn = np.asarray(g["per_seed"]["comm"]), np.asarray(g["per_seed"]["naive"])
+    assert gc.shape == gn.shape == (len(QUICK.seeds),) and np.all(gc > 0) and np.all(gn > 0)
+    ref = scipy_stats.ttest_ind(gc, gn, equal_var=False)
+    np.testing.assert_allclose([g["welch"]["t"], g["welch"]["p"]], [ref.statistic, ref.pvalue], rtol=1e-8)
+    assert g["welch"]["significant"] == (ref.pvalue < 0.05)
+    (line,) = [l for l in proc.stdout.splitlines() if l.startswith("claim (i), greedy policy")]
+    assert ("NOT significant" in line) == (not g["welch"]["significant"]), line
     ib = np.stack([run.metrics["ib_loss"] for run in quick_runs("comm", QUICK.seeds, cache)])
     k = max(1, n // 10)
     np.testing.assert_allclose([r["ib_loss_first_10pct"], r["ib_loss_last_10pct"]],
                                [ib[:, :k].mean(), ib[:, -k:].mean()], rtol=1e-6)
     assert r["ib_loss_first_10pct"] > 0
     assert all_finite({k: v for k, v in r.items() if k != "claim_i"})
+
+
+def test_ablation_runs_each_variant_and_tests_it_against_the_default(tmp_path):
+    """Two variants on the test preset (one shares the default's compile, one needs its own):
+    per-seed greedy bounds, Welch's test against the default (scipy as reference), the table."""
+    from experiments import ablation
+    r = ablation.main(["--training", "test", "--out", str(tmp_path), "--seeds", "0", "1", "--fast-compile",
+                       "--variants", "no entropy bonus", "no dueling head"])
+    assert list(r["rows"]) == ["default", "no entropy bonus", "no dueling head"]
+    groups = ablation.groups(ablation.PRESETS["test"].config, list(r["rows"]))
+    assert [names for _, names in groups] == [["default", "no entropy bonus"], ["no dueling head"]]
+    base = np.asarray(r["rows"]["default"]["final_bound_m"]["per_seed"])
+    for name, row in r["rows"].items():
+        b = np.asarray(row["final_bound_m"]["per_seed"])
+        assert b.shape == (2,) and np.all(b > 0) and row["final_bound_m"]["mean"] == pytest.approx(b.mean())
+        if name == "default":
+            continue
+        w, ref = row["vs_default"], scipy_stats.ttest_ind(b, base, equal_var=False)
+        if w["t"] is not None:
+            np.testing.assert_allclose([w["t"], w["p"]], [ref.statistic, ref.pvalue], rtol=1e-8)
+        assert row["verdict"] == ablation.verdict(w)
+    # the two seeds differ (distinct keys); the config override reaches its program (another network)
+    assert base[0] != base[1] and r["rows"]["no dueling head"]["final_bound_m"]["per_seed"] != base.tolist()
+    assert r["rows"]["no entropy bonus"]["hparams_overrides"] == {"ent_coef": 0.0}
+    md = (tmp_path / "ablation.md").read_text()
+    assert "| no dueling head |" in md and (tmp_path / "ablation.png").stat().st_size > 10_000

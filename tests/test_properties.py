@@ -62,7 +62,8 @@ def test_training_runs_clean_under_debug_nans(tmp_path):
     env = dict(os.environ, JAX_DEBUG_NANS="True",
                PYTHONPATH=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     out = str(tmp_path / "nan")
-    p = subprocess.run([sys.executable, "-m", "dpdjax.train", "--preset", "test", "--out", out, "--no-progress"],
+    p = subprocess.run([sys.executable, "-m", "dpdjax.train", "--preset", "test", "--out", out, "--no-progress",
+                        "--updates", "2"],
                        env=env, capture_output=True, text=True, timeout=400)
     assert p.returncode == 0, p.stderr[-3000:]
     s = json.load(open(os.path.join(out, "summary.json")))

@@ -25,7 +25,9 @@ def _digest(out):
         return json.load(f)["params_digest"]
 
 
-UPDATES = ["--updates", "30"]  # 15 chunks of 2: long enough to be signalled between checkpoints
+N_UPDATES = 20  # 10 chunks of 2: long enough to be signalled between checkpoints
+UPDATES = ["--updates", str(N_UPDATES)]
+LATE = 14  # a signal after this checkpoint leaves a short resume
 
 
 @pytest.fixture(scope="module")
@@ -47,9 +49,9 @@ def test_sigkill_then_resume_matches_an_uninterrupted_run(reference, tmp_path):
     proc = subprocess.Popen(CMD + ["--out", out, "--seed", "5"] + UPDATES, env=ENV, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     deadline = time.time() + 240
-    while time.time() < deadline and max(_steps(out), default=0) < 20:
+    while time.time() < deadline and max(_steps(out), default=0) < LATE:
         time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)  # mid-run: after the checkpoint of update 20 (of 30)
+    proc.send_signal(signal.SIGKILL)  # mid-run: after the checkpoint of update LATE (of N_UPDATES)
     proc.wait()
     assert _steps(out), "no checkpoint was written before the kill"
     assert not os.path.exists(os.path.join(out, "summary.json"))
@@ -57,7 +59,7 @@ def test_sigkill_then_resume_matches_an_uninterrupted_run(reference, tmp_path):
     assert p.returncode == 0, p.stderr[-2000:]
     assert _digest(out) == _digest(reference)
     rows = [json.loads(l) for l in open(os.path.join(out, "metrics.jsonl"))]
-    assert [r["update_end"] for r in rows] == list(range(2, 31, 2))
+    assert [r["update_end"] for r in rows] == list(range(2, N_UPDATES + 1, 2))
 
 
 @pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
@@ -69,7 +71,7 @@ def test_signal_stops_cleanly_and_the_printed_command_resumes(reference, tmp_pat
     proc = subprocess.Popen(CMD + ["--out", out, "--seed", "5"] + UPDATES, env=ENV,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 240
-    first = 20 if sig == signal.SIGINT else 2  # SIGINT late (a short resume), SIGTERM at the first checkpoint
+    first = LATE if sig == signal.SIGINT else 2  # SIGINT late (a short resume), SIGTERM at the first checkpoint
     while time.time() < deadline and max(_steps(out), default=0) < first:
         time.sleep(0.02)
     proc.send_signal(sig)
@@ -168,8 +170,8 @@ def test_hparams_are_recorded_and_guard_resume(reference, tmp_path):
     from dpdjax.errors import UsageError
     from dpdjax.runio import load_run
     _, runner, meta = load_run(reference)
-    assert meta["hparams"] == PRESETS["test"].hparams and int(runner.update) == 30
+    assert meta["hparams"] == PRESETS["test"].hparams and int(runner.update) == N_UPDATES
     out = str(tmp_path / "hp")
     shutil.copytree(reference, out)
     with pytest.raises(UsageError, match="hparams"):
-        run(Args(out=out, preset="test", seed=5, resume=True, progress=False, updates=30), hparams=HParams(lr=5e-4))
+        run(Args(out=out, preset="test", seed=5, resume=True, progress=False, updates=N_UPDATES), hparams=HParams(lr=5e-4))

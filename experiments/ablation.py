@@ -1,0 +1,192 @@
+"""Ablation of the trainer's departures from the paper: each one alone against the paper's
+literal choice, several seeds, the greedy policy's final bound with its standard error.
+
+    python -m experiments.ablation --training smoke --out DIR [--seeds 0 1 2]
+
+Variants (one change each against the default trainer, ``dpdjax.config`` presets):
+
+* ``one-step target``: ``td_lambda = 0``, the one-step target r + gamma E_pi Q_tot(s') of
+  eq. 20 (with the expected next value; the default is TD(lambda = 0.8)).
+* ``eq. 25 advantage``: ``advantage = "eq25"``, the paper's counterfactual advantage alone
+  (the default adds the TD(lambda) error of the joint value).
+* ``no ratio clip``: ``clip_eps = 1e6`` (the plain policy gradient of eq. 24 on the two epochs
+  of minibatches; the default clips the ratio at 0.2).
+* ``no entropy bonus``: ``ent_coef = 0``.
+* ``no dueling head``: ``dueling = False`` (plain Q outputs).
+* ``decoder sees history``: ``decoder_input = "history"``: the IB decoder q(a^v | m, rho^v)
+  reads the vice station's recurrent state (the paper's rho^v) instead of its observation.
+
+Every variant trains the same seeds (``PRNGKey(seed)``), vmapped over (seed, HParams) where
+only HParams differ (one compile), and is scored by the greedy policy on the fixed evaluation
+starts of the default map (``dpdjax.evaluation.evaluate``, ``eval_episodes`` starts): per seed
+the mean final-step bound. Seeds are the unit: mean, standard error, and Welch's t-test of each
+variant against the default (:func:`experiments.stats.welch`); a difference with p >= 0.05 is
+reported as not separated. The training rollouts' final return (mean over the last 10% of
+updates) is listed beside it.
+
+Writes DIR/ablation.json, DIR/ablation.md and DIR/ablation.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+from typing import Dict, List, Tuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dpdjax.cliutil import INT32_SEED, OneLineParser, ranged, run_command
+from dpdjax.config import PRESETS, HParams, TrainConfig, config_to_dict, hparams_to_dict
+from dpdjax.evaluation import evaluate
+from dpdjax.plotting import new_figure
+from dpdjax.runio import atomic_write_json, atomic_write_text
+from dpdjax.timing import timed
+from dpdjax.train import make_train
+from experiments import stats
+
+NAME = "ablation"
+DEFAULT = "default"
+# variant -> (TrainConfig overrides, HParams overrides, the paper's literal choice it restores)
+ABLATIONS: Dict[str, Tuple[dict, dict, str]] = {
+    DEFAULT: ({}, {}, "the trainer as shipped"),
+    "one-step target": ({}, {"td_lambda": 0.0}, "eq. 20 one-step TD target"),
+    "eq. 25 advantage": ({"advantage": "eq25"}, {}, "eq. 25 counterfactual advantage alone"),
+    "no ratio clip": ({}, {"clip_eps": 1e6}, "unclipped policy gradient (eq. 24)"),
+    "no entropy bonus": ({}, {"ent_coef": 0.0}, "no entropy term"),
+    "no dueling head": ({"dueling": False}, {}, "plain Q outputs"),
+    "decoder sees history": ({"decoder_input": "history"}, {}, "q(a^v | m, rho^v) of the recurrent state"),
+}
+
+
+def groups(base: TrainConfig, names=tuple(ABLATIONS)) -> List[Tuple[TrainConfig, List[str]]]:
+    """The variants ``names`` grouped by TrainConfig (those differing only in HParams share a
+    compile), in the order of :data:`ABLATIONS`."""
+    out: Dict[str, Tuple[TrainConfig, List[str]]] = {}
+    for name in [n for n in ABLATIONS if n in names]:
+        cfg_over = ABLATIONS[name][0]
+        config = dataclasses.replace(base, **cfg_over)
+        key = repr(config)
+        out.setdefault(key, (config, []))[1].append(name)
+    return list(out.values())
+
+
+def train_and_score(config: TrainConfig, hps: List[HParams], seeds: List[int], fast: bool):
+    """Train every (HParams, seed) pair vmapped in one program, then evaluate each greedily.
+    Returns per pair: (final bound of the greedy policy, m; final training return), and walls."""
+    pairs = [(h, s) for h in hps for s in seeds]
+    keys = jnp.stack([jax.random.PRNGKey(s) for _, s in pairs])
+    hp = jax.tree.map(lambda *x: jnp.asarray(x, jnp.float32), *[h for h, _ in pairs])
+    (runner, metrics), c_s, r_s = timed(("ablation-train", config), jax.vmap(make_train(config)), (keys, hp),
+                                        fast=fast)
+    bounds, returns = [], []
+    t0 = time.perf_counter()
+    for i in range(len(pairs)):
+        params = jax.tree.map(lambda x: x[i], runner.params)
+        greedy, _ = evaluate(config, params)
+        bounds.append(float(np.asarray(greedy.bounds[-1], np.float64).mean()))
+        returns.append(stats.final_mean(np.asarray(metrics["episode_return"][i])))
+    return (np.array(bounds).reshape(len(hps), len(seeds)), np.array(returns).reshape(len(hps), len(seeds)),
+            dict(train_compile_s=c_s, train_s=r_s, evaluate_s=time.perf_counter() - t0))
+
+
+def verdict(w: dict) -> str:
+    """How the variant compares with the default at 5% (lower bound is better)."""
+    if w["p"] is None:
+        return "no spread"
+    if not w["significant"]:
+        return "not separated"
+    return "literal choice worse" if w["difference"] > 0 else "literal choice better"
+
+
+def plot(path: Path, rows: dict, title: str) -> None:
+    fig = new_figure(figsize=(7.5, 4.5))
+    ax = fig.subplots()
+    names = list(rows)
+    y = np.arange(len(names))
+    for i, n in enumerate(names):
+        r = rows[n]
+        ax.errorbar(r["final_bound_m"]["mean"], i, xerr=r["final_bound_m"]["se"], fmt="o", color=f"C{i}", capsize=3)
+        ax.plot(r["final_bound_m"]["per_seed"], [i] * len(r["final_bound_m"]["per_seed"]), "x", color=f"C{i}",
+                ms=4, alpha=0.6)
+    ax.set_yticks(y, names, fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel("greedy final bound (m): mean ± s.e. over seeds (x: seeds)")
+    ax.set_title(title, fontsize=10)
+    ax.grid(True, axis="x", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def table(rows: dict, training: str, seeds: List[int], episodes: int) -> str:
+    lines = [f"### Ablation ({training} preset; {len(seeds)} seeds {seeds}; greedy, {episodes} fixed starts)", "",
+             "| variant | restores | final bound (m), mean ± s.e. | vs default (m) | Welch t | p | verdict | "
+             "training return, mean ± s.e. |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for name, r in rows.items():
+        b, g = r["final_bound_m"], r["training_return"]
+        w = r.get("vs_default")
+        diff = "" if w is None else f"{w['difference']:+.3f} ± {w['standard_error']:.3f}"
+        t = "" if w is None or w["t"] is None else f"{w['t']:.2f}"
+        p = "" if w is None or w["p"] is None else f"{w['p']:.3f}"
+        lines.append(f"| {name} | {r['restores']} | {b['mean']:.3f} ± {b['se']:.3f} | {diff} | {t} | {p} | "
+                     f"{r.get('verdict', '')} | {g['mean']:.2f} ± {g['se']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> dict:
+    p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--training", choices=sorted(PRESETS), default="smoke", help="training preset")
+    p.add_argument("--out", required=True, help="output directory (created)")
+    p.add_argument("--seeds", type=ranged(int, *INT32_SEED), nargs="+", default=[0, 1, 2], help="training seeds")
+    p.add_argument("--variants", nargs="+", choices=list(ABLATIONS), default=list(ABLATIONS),
+                   help="variants to run (the default is always run)")
+    p.add_argument("--fast-compile", action="store_true",
+                   help="XLA backend optimisation level 0 (tests; timings not for reporting)")
+    args = p.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    preset = PRESETS[args.training]
+    seeds = list(args.seeds)
+    t0 = time.perf_counter()
+    scored, walls = {}, {}
+    chosen = [n for n in ABLATIONS if n == DEFAULT or n in args.variants]
+    for config, names in groups(preset.config, chosen):
+        hps = [preset.hparams.replace(**ABLATIONS[n][1]) for n in names]
+        b, g, w = train_and_score(config, hps, seeds, args.fast_compile)
+        for i, n in enumerate(names):
+            scored[n] = (b[i], g[i], config, hps[i])
+        walls[" + ".join(names)] = w
+    base_b = scored[DEFAULT][0]
+    rows = {}
+    for name in chosen:
+        b, g, config, hp = scored[name]
+        row = dict(restores=ABLATIONS[name][2], final_bound_m=dict(stats.mean_se(b), per_seed=b.tolist()),
+                   training_return=dict(stats.mean_se(g), per_seed=g.tolist()),
+                   config_overrides=ABLATIONS[name][0], hparams_overrides=ABLATIONS[name][1])
+        if name != DEFAULT:
+            row["vs_default"] = stats.welch(b, base_b)
+            row["verdict"] = verdict(row["vs_default"])
+        rows[name] = row
+    result = dict(training_preset=args.training, seeds=seeds, eval_episodes=preset.config.eval_episodes,
+                  train_config=config_to_dict(preset.config), hparams=hparams_to_dict(preset.hparams),
+                  rows=rows, fast_compile=args.fast_compile, jax=jax.__version__, device=str(jax.devices()[0]),
+                  wall_s=dict(groups=walls, total=time.perf_counter() - t0),
+                  definition="per seed: mean final-step bound of the greedy policy over the fixed evaluation "
+                             "starts of the default map; vs_default: Welch's t-test over seeds, variant minus "
+                             "default (positive: the literal choice ends with a larger bound)")
+    md = table(rows, args.training, seeds, preset.config.eval_episodes)
+    atomic_write_text(out / f"{NAME}.md", md)
+    atomic_write_json(out / f"{NAME}.json", result)
+    plot(out / f"{NAME}.png", rows, f"Ablation ({args.training} preset, {len(seeds)} seeds)")
+    print(md)
+    print(f"wrote {out / (NAME + '.json')}, {NAME}.md and {NAME}.png ({result['wall_s']['total']:.0f} s)")
+    return result
+
+
+if __name__ == "__main__":
+    sys.exit(run_command(main))
