@@ -40,22 +40,16 @@ def test_second_call_of_the_jitted_update_does_not_recompile():
     assert chunk._cache_size() == n == 1
 
 
-def test_same_seed_same_digest_and_seeds_differ():
-    train = jax.jit(make_train(TINY))
-    a, _ = train(jax.random.PRNGKey(3))
-    b, _ = train(jax.random.PRNGKey(3))
-    c, _ = train(jax.random.PRNGKey(4))
-    assert params_digest(a.params) == params_digest(b.params)
-    assert params_digest(a.params) != params_digest(c.params)
-
-
-def test_train_vmaps_over_seeds():
+def test_train_vmaps_over_seeds_same_seed_same_digest():
+    """make_train vmapped over keys (one compile): a repeated seed gives the same parameters
+    (params_digest), another seed other parameters; every metric has [seeds, n_updates]."""
     train = jax.jit(jax.vmap(make_train(TINY), in_axes=(0, None)))
-    runners, metrics = train(jax.random.split(jax.random.PRNGKey(0), 2), HParams())
-    assert metrics["final_bound"].shape == (2, TINY.n_updates)
+    keys = jnp.stack([jax.random.PRNGKey(3), jax.random.PRNGKey(3), jax.random.PRNGKey(4)])
+    runners, metrics = train(keys, HParams())
+    assert metrics["final_bound"].shape == (3, TINY.n_updates)
     assert np.all(np.isfinite(np.asarray(metrics["td_loss"])))
-    leaf = jax.tree.leaves(runners.params)[0]
-    assert leaf.shape[0] == 2 and not np.allclose(leaf[0], leaf[1])
+    digests = [params_digest(jax.tree.map(lambda x: x[i], runners.params)) for i in range(3)]
+    assert digests[0] == digests[1] != digests[2]
 
 
 def test_naive_variant_sends_no_message():
