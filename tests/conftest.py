@@ -46,3 +46,14 @@ def random_scene(key, *, L=None, M=None, J=None, K=None, span=4000.0, freq_offse
     return make_scenario(stations=stations, emitter=emitter, array_angles=angles,
                          freqs=centred_freqs(J) + freq_offset, waveform=wf, gains=gains,
                          noise_var=noise, n_elements=M)
+
+
+# The longest files first: pytest-xdist (--dist loadfile) hands out whole files in collection
+# order, so a long file collected last would leave the other workers idle at the end.
+LONGEST_FIRST = ("test_train.py", "test_reliability.py", "test_experiments.py", "test_multi_emitter.py",
+                 "test_notebooks.py", "test_crlb.py", "test_env.py", "test_cli.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(os.path.basename(str(item.fspath)), len(rank)))  # stable: order within a file kept
