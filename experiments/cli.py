@@ -36,7 +36,9 @@ class Setup(NamedTuple):
 
 def parse(description: str, argv=None, *, seeds: bool = False, seed: Optional[str] = None) -> Setup:
     """Parse an experiment's command line: ``--preset``, ``--out``, ``--cache``, ``--runs``, and
-    ``--seeds`` (``seeds``) or ``--seed`` (``seed``: its help text); create the directories."""
+    ``--seeds`` (``seeds``) and / or ``--seed`` (``seed``: its help text); create the directories.
+    :attr:`Setup.seeds` is ``--seeds`` (or the preset's) where there is ``--seeds``, else
+    ``(--seed,)``."""
     p = OneLineParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=sorted(EXPERIMENT_PRESETS), default="paper")
     p.add_argument("--out", required=True, help="output directory (created)")
@@ -53,7 +55,10 @@ def parse(description: str, argv=None, *, seeds: bool = False, seed: Optional[st
     cache = Path(args.cache) if args.cache else out / "cache"
     out.mkdir(parents=True, exist_ok=True)
     cache.mkdir(parents=True, exist_ok=True)
-    chosen = (args.seed,) if seed is not None else tuple(args.seeds) if seeds and args.seeds else preset.seeds
+    if seeds:
+        chosen = tuple(args.seeds) if args.seeds else preset.seeds
+    else:
+        chosen = (args.seed,) if seed is not None else preset.seeds
     return Setup(args=args, preset=preset, out=out, cache=cache, seeds=chosen)
 
 

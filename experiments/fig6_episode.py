@@ -1,7 +1,7 @@
 """Paper Fig. 6: trained agents executing the task: CRLB and DPD RMSE per step, and the
 agentwise values V_i where agents are in low-SNR regions.
 
-    python -m experiments.fig6_episode --preset {quick,paper} --out DIR [--runs runs] [--seed 0]
+    python -m experiments.fig6_episode --preset {quick,paper} --out DIR [--runs runs] [--seed 0] [--seeds 0 1 2 3 4]
 
 The greedy episodes of the agents with messages (paper: RUNS/paper_comm_s{seed}; quick: the
 cached quick training) from the first ``episodes`` fixed evaluation starts on the default map.
@@ -15,12 +15,13 @@ V_i = sum_a pi_i(a) Q_i(a) come from re-running the networks over the trajectory
 Claim (ii): RMSE / bound, sqrt(sum MSE / sum B^2) over a set of (episode, step) pairs (1 = an
 efficient estimator at the geometry). ``claim_ii`` is that of the figure's episodes (one seed)
 over their final 10 steps. ``claim_ii_all_seeds`` measures it with seeds as the unit: every seed
-of the agents with messages, ``claim_ii_episodes`` greedy episodes each, every step from the
-first to the last, ``claim_ii_n_est`` DPD realisations per step; per seed over all steps, the
-first and the final 10 steps, the low-SNR steps (some station in a low-SNR region: noise rise
-> 3 dB) and the clear steps apart; then mean and standard error over seeds. A ratio near 1 at
-every step says the estimator is efficient wherever the agents go; it does not by itself say
-that the learned geometry brought it about.
+of ``--seeds`` (default: the preset's) of the agents with messages, ``claim_ii_episodes``
+greedy episodes each, every step from the first to the last, ``claim_ii_n_est`` DPD
+realisations per step; per seed over all steps, the first and the final 10 steps, the low-SNR
+steps (some station in a low-SNR region: noise rise > 3 dB) and the clear steps apart; then
+mean and standard error over seeds. A ratio near 1 at every step says the estimator is
+efficient wherever the agents go; it does not by itself say that the learned geometry brought
+it about.
 
 Writes DIR/fig6_episode.png and DIR/fig6_episode.json.
 """
@@ -140,10 +141,10 @@ def plot(path: Path, steps, bound_rms, rmse_rms, shown: dict, title: str) -> Non
 
 
 def main(argv=None) -> dict:
-    setup = cli.parse(__doc__, argv, seed="training seed of the agents with messages")
+    setup = cli.parse(__doc__, argv, seed="training seed of the agents with messages in the figure", seeds=True)
     preset, out = setup.preset, setup.out
     t0 = time.perf_counter()
-    (run,) = setup.trained("comm")
+    (run,) = setup.trained("comm", [setup.args.seed])
     n_ep = preset.episodes
     greedy, _, c_eval, r_eval = evaluate_run(preset, run, default_worlds(run.config.eval_episodes))
     traj = jax.tree.map(lambda x: x[:, :n_ep], greedy)
@@ -200,7 +201,7 @@ def main(argv=None) -> dict:
                            note="pooled over agents, steps and episodes; low-SNR steps are mostly early "
                                 "(far from the emitter), so this mixes the region's effect with time; window_mean_clear is the "
                                 "mean over clear station-steps within the first window_steps steps"),
-        claim_ii_all_seeds=claim_ii_over_seeds(preset, setup.trained("comm", preset.seeds)),
+        claim_ii_all_seeds=claim_ii_over_seeds(preset, setup.trained("comm", setup.seeds)),
         shown_episode=shown_e,
         wall_s=dict(evaluate_compile=c_eval, evaluate=r_eval, dpd_mse_compile=c_mse, dpd_mse=r_mse,
                     total=time.perf_counter() - t0),

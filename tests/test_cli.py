@@ -2,7 +2,6 @@
 work, the dpdjax console commands, and imports that run one way (no circle, top level only)."""
 
 import ast
-import json
 import pathlib
 import subprocess
 import sys
@@ -73,21 +72,6 @@ def test_dpdjax_command_dispatch(capsys):
     assert cli.main(["train", "--help"]) == 0 and "--preset" in capsys.readouterr().out
 
 
-def test_evaluate_command_reproduces_the_summary(tmp_path):
-    """`dpdjax evaluate` on a finished run gives the bounds its summary.json reports (same
-    fixed evaluation episodes) and writes the JSON and the figure."""
-    run = tmp_path / "run"
-    assert cli.train_main(["--preset", "test", "--out", str(run), "--no-progress", "--updates", "2"]) == 0
-    summary = json.loads((run / "summary.json").read_text())
-    out = tmp_path / "eval"
-    assert cli.main(["evaluate", "--run", str(run), "--out", str(out)]) == 0
-    result = json.loads((out / "evaluation.json").read_text())
-    for k in ("final_bound_m", "random_bound_m", "initial_bound_m", "final_clumped_fraction"):
-        assert result[k] == pytest.approx(summary[k], rel=1e-6), k
-    assert result["n_episodes"] == summary["eval_episodes"] and result["step"] == 2
-    assert (out / "evaluation.png").stat().st_size > 10_000
-
-
 # ---------------------------------------------------------------------------------------
 # PACKAGE STRUCTURE
 # ---------------------------------------------------------------------------------------
@@ -154,9 +138,12 @@ def test_package_imports_run_one_way_at_top_level():
 def test_python_m_entry_points_keep_working():
     """`python -m dpdjax.train` and `python -m dpdjax.baselines` answer --help (same flags as
     the dpdjax console commands)."""
-    for module, flag in (("dpdjax.train", "--no-comm"), ("dpdjax.baselines", "--stations")):
-        p = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=120)
-        assert p.returncode == 0 and flag in p.stdout, (module, p.stderr[-2000:])
+    procs = {(module, flag): subprocess.Popen([sys.executable, "-m", module, "--help"], stdout=subprocess.PIPE,
+                                              stderr=subprocess.PIPE, text=True)  # both at once
+             for module, flag in (("dpdjax.train", "--no-comm"), ("dpdjax.baselines", "--stations"))}
+    for (module, flag), p in procs.items():
+        stdout, stderr = p.communicate(timeout=120)
+        assert p.returncode == 0 and flag in stdout, (module, stderr[-2000:])
 
 
 # experiment and benchmark commands (argparse): module, flag, a value out of range, flags every call needs

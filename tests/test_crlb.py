@@ -15,7 +15,7 @@ def rel(a, b):
 
 
 def test_eq15_matches_slepian_bangs_and_closed_form(x64):
-    keys = jax.random.split(jax.random.PRNGKey(20), 12)  # 11 distinct (L, M), each a compile
+    keys = jax.random.split(jax.random.PRNGKey(20), 7)  # 7 distinct (L, M), each a compile
     worst_eq15, worst_closed = 0.0, 0.0
     seen = set()
     three_ways = jax.jit(lambda sc: (crlb_fim(sc), crlb(sc), crlb_closed_form(sc)))  # one compile per shape

@@ -273,27 +273,40 @@ def test_fig5_learning_curves_with_python_m(tmp_path, cache):
     assert all_finite({k: v for k, v in r.items() if k != "claim_i"})
 
 
-def test_ablation_runs_each_variant_and_tests_it_against_the_default(tmp_path):
-    """Two variants on the test preset (one shares the default's compile, one needs its own):
-    per-seed greedy bounds, Welch's test against the default (scipy as reference), the table."""
+def test_ablation_groups_variants_by_program():
+    """Variants that differ only in HParams share one vmapped program; a TrainConfig change
+    (another network or target) gets its own, with the override applied."""
+    from experiments import ablation
+    base = ablation.PRESETS["test"].config
+    groups = ablation.groups(base)
+    names = [n for _, ns in groups for n in ns]
+    assert sorted(names) == sorted(ablation.ABLATIONS) and groups[0][1][0] == ablation.DEFAULT
+    for config, ns in groups:
+        for n in ns:
+            cfg_over, hp_over, _ = ablation.ABLATIONS[n]
+            assert all(getattr(config, k) == v for k, v in cfg_over.items()), n
+            assert cfg_over or config == base, n  # HParams-only variants run the default's program
+    assert {n for _, ns in groups for n in ns if not ablation.ABLATIONS[n][0]} == set(groups[0][1])
+    assert ablation.verdict(dict(p=0.2, significant=False, difference=0.1)) == "not separated"
+    assert ablation.verdict(dict(p=0.01, significant=True, difference=0.1)) == "literal choice worse"
+
+
+def test_ablation_runs_a_variant_and_tests_it_against_the_default(tmp_path):
+    """One variant on the test preset (it shares the default's compile): per-seed greedy bounds,
+    Welch's test against the default (scipy as reference), the table and the figure."""
     from experiments import ablation
     r = ablation.main(["--training", "test", "--out", str(tmp_path), "--seeds", "0", "1", "--fast-compile",
-                       "--variants", "no entropy bonus", "no dueling head"])
-    assert list(r["rows"]) == ["default", "no entropy bonus", "no dueling head"]
-    groups = ablation.groups(ablation.PRESETS["test"].config, list(r["rows"]))
-    assert [names for _, names in groups] == [["default", "no entropy bonus"], ["no dueling head"]]
+                       "--variants", "no ratio clip"])
+    assert list(r["rows"]) == ["default", "no ratio clip"] and len(r["wall_s"]["groups"]) == 1
     base = np.asarray(r["rows"]["default"]["final_bound_m"]["per_seed"])
-    for name, row in r["rows"].items():
-        b = np.asarray(row["final_bound_m"]["per_seed"])
-        assert b.shape == (2,) and np.all(b > 0) and row["final_bound_m"]["mean"] == pytest.approx(b.mean())
-        if name == "default":
-            continue
-        w, ref = row["vs_default"], scipy_stats.ttest_ind(b, base, equal_var=False)
-        if w["t"] is not None:
-            np.testing.assert_allclose([w["t"], w["p"]], [ref.statistic, ref.pvalue], rtol=1e-8)
-        assert row["verdict"] == ablation.verdict(w)
-    # the two seeds differ (distinct keys); the config override reaches its program (another network)
-    assert base[0] != base[1] and r["rows"]["no dueling head"]["final_bound_m"]["per_seed"] != base.tolist()
-    assert r["rows"]["no entropy bonus"]["hparams_overrides"] == {"ent_coef": 0.0}
-    md = (tmp_path / "ablation.md").read_text()
-    assert "| no dueling head |" in md and (tmp_path / "ablation.png").stat().st_size > 10_000
+    assert base.shape == (2,) and base[0] != base[1] and np.all(base > 0)  # two seeds, two runs
+    row = r["rows"]["no ratio clip"]
+    b = np.asarray(row["final_bound_m"]["per_seed"])
+    assert b.shape == (2,) and np.all(b > 0) and row["final_bound_m"]["mean"] == pytest.approx(b.mean())
+    assert row["hparams_overrides"] == {"clip_eps": 1e6}
+    w, ref = row["vs_default"], scipy_stats.ttest_ind(b, base, equal_var=False)
+    if w["t"] is not None:
+        np.testing.assert_allclose([w["t"], w["p"]], [ref.statistic, ref.pvalue], rtol=1e-8)
+    assert row["verdict"] == ablation.verdict(w)
+    assert "| no ratio clip |" in (tmp_path / "ablation.md").read_text()
+    assert (tmp_path / "ablation.png").stat().st_size > 10_000

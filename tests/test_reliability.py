@@ -1,5 +1,5 @@
 """Crash safety of the training CLI: SIGKILL / SIGINT / SIGTERM and resume, corrupt checkpoints,
-config mismatch."""
+config mismatch; and `dpdjax evaluate` reading the finished run back."""
 
 import json
 import os
@@ -175,3 +175,17 @@ def test_hparams_are_recorded_and_guard_resume(reference, tmp_path):
     shutil.copytree(reference, out)
     with pytest.raises(UsageError, match="hparams"):
         run(Args(out=out, preset="test", seed=5, resume=True, progress=False, updates=N_UPDATES), hparams=HParams(lr=5e-4))
+
+
+def test_evaluate_command_reproduces_the_summary(reference, tmp_path):
+    """`dpdjax evaluate` on the finished reference run gives the bounds its summary.json reports
+    (same fixed evaluation episodes) and writes the JSON and the figure."""
+    from dpdjax.cli import main
+    summary = json.loads(open(os.path.join(reference, "summary.json")).read())
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--run", reference, "--out", str(out)]) == 0
+    result = json.loads((out / "evaluation.json").read_text())
+    for k in ("final_bound_m", "random_bound_m", "initial_bound_m", "final_clumped_fraction"):
+        assert result[k] == pytest.approx(summary[k], rel=1e-6), k
+    assert result["n_episodes"] == summary["eval_episodes"] and result["step"] == N_UPDATES
+    assert (out / "evaluation.png").stat().st_size > 10_000
