@@ -16,8 +16,8 @@ Variants (one change each against the default trainer, ``dpdjax.config`` presets
 * ``decoder sees history``: ``decoder_input = "history"``: the IB decoder q(a^v | m, rho^v)
   reads the vice station's recurrent state (the paper's rho^v) instead of its observation.
 
-Every variant trains the same seeds (``PRNGKey(seed)``), vmapped over (seed, HParams) where
-only HParams differ (one compile), and is scored by the greedy policy on the fixed evaluation
+Every variant trains the same seeds (``PRNGKey(seed)``), one compile per TrainConfig (variants
+that differ only in HParams share it), and is scored by the greedy policy on the fixed evaluation
 starts of the default map (``dpdjax.evaluation.evaluate``, ``eval_episodes`` starts): per seed
 the mean final-step bound. Seeds are the unit: mean, standard error, and Welch's t-test of each
 variant against the default (:func:`experiments.stats.welch`); a difference with p >= 0.05 is
@@ -37,7 +37,6 @@ from pathlib import Path
 from typing import Dict, List, Tuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from dpdjax.cliutil import INT32_SEED, OneLineParser, ranged, run_command
@@ -59,7 +58,7 @@ ABLATIONS: Dict[str, Tuple[dict, dict, str]] = {
     "no ratio clip": ({}, {"clip_eps": 1e6}, "unclipped policy gradient (eq. 24)"),
     "no entropy bonus": ({}, {"ent_coef": 0.0}, "no entropy term"),
     "no dueling head": ({"dueling": False}, {}, "plain Q outputs"),
-    "decoder sees history": ({"decoder_input": "history"}, {}, "q(a^v | m, rho^v) of the recurrent state"),
+    "decoder sees history": ({"decoder_input": "history"}, {}, "q(a^v given m, rho^v): the recurrent state"),
 }
 
 
@@ -76,22 +75,32 @@ def groups(base: TrainConfig, names=tuple(ABLATIONS)) -> List[Tuple[TrainConfig,
 
 
 def train_and_score(config: TrainConfig, hps: List[HParams], seeds: List[int], fast: bool):
-    """Train every (HParams, seed) pair vmapped in one program, then evaluate each greedily.
-    Returns per pair: (final bound of the greedy policy, m; final training return), and walls."""
-    pairs = [(h, s) for h in hps for s in seeds]
-    keys = jnp.stack([jax.random.PRNGKey(s) for _, s in pairs])
-    hp = jax.tree.map(lambda *x: jnp.asarray(x, jnp.float32), *[h for h, _ in pairs])
-    (runner, metrics), c_s, r_s = timed(("ablation-train", config), jax.vmap(make_train(config)), (keys, hp),
-                                        fast=fast)
+    """Train every (HParams, seed) pair with one compiled program (HParams and the key are its
+    arguments), then evaluate each greedily. Returns [len(hps), len(seeds)] arrays of the greedy
+    policy's final bound (m) and the final training return, and the walls.
+
+    The pairs run one after another rather than vmapped: on this machine's XLA CPU runtime the
+    vmapped smoke-size training (12 pairs) stalled with every thread idle, while the same
+    program one pair at a time runs at the same total cost.
+    """
     bounds, returns = [], []
-    t0 = time.perf_counter()
-    for i in range(len(pairs)):
-        params = jax.tree.map(lambda x: x[i], runner.params)
-        greedy, _ = evaluate(config, params)
-        bounds.append(float(np.asarray(greedy.bounds[-1], np.float64).mean()))
-        returns.append(stats.final_mean(np.asarray(metrics["episode_return"][i])))
-    return (np.array(bounds).reshape(len(hps), len(seeds)), np.array(returns).reshape(len(hps), len(seeds)),
-            dict(train_compile_s=c_s, train_s=r_s, evaluate_s=time.perf_counter() - t0))
+    walls = dict(train_compile_s=0.0, train_s=0.0, evaluate_s=0.0)
+    for h in hps:
+        for s in seeds:
+            (runner, metrics), c_s, r_s = timed(("ablation-train", config), make_train(config),
+                                                (jax.random.PRNGKey(s), h), fast=fast)
+            walls["train_compile_s"] += c_s
+            walls["train_s"] += r_s
+            t0 = time.perf_counter()
+            greedy, _ = evaluate(config, runner.params)
+            bounds.append(float(np.asarray(greedy.bounds[-1], np.float64).mean()))
+            walls["evaluate_s"] += time.perf_counter() - t0
+            returns.append(stats.final_mean(np.asarray(metrics["episode_return"])))
+            print(f"  advantage={config.advantage} dueling={config.dueling} decoder_input={config.decoder_input} "
+                  f"td_lambda={h.td_lambda:g} clip_eps={h.clip_eps:g} ent_coef={h.ent_coef:g} seed {s}: "
+                  f"greedy final bound {bounds[-1]:.3f} m", flush=True)
+    shape = (len(hps), len(seeds))
+    return np.array(bounds).reshape(shape), np.array(returns).reshape(shape), walls
 
 
 def verdict(w: dict) -> str:
