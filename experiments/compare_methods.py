@@ -241,7 +241,7 @@ def main(argv=None) -> dict:
     md += "| world | method | fraction, mean | s.e. | over |\n| --- | --- | --- | --- | --- |\n"
     for world_name, w in results.items():
         for name, f in w["claim_iii"]["fractions"].items():
-            md += f"| {world_name} | {name} | {f['mean']:.3f} | {f['se']:.3f} | {f['n']} {f['unit']}s |\n"
+            md += f"| {world_name} | {name} | {f['mean']:.3f} | {f['se']:.3f} | {f['n']} {f['unit']}{'s' * (f['n'] != 1)} |\n"
     paired_rows = results["held-out random maps"]["claim_iii"]["paired_by_map"]
     md += "\n| held-out maps, paired by map | difference | s.e. | t | p |\n| --- | --- | --- | --- | --- |\n"
     for name, d in paired_rows.items():
