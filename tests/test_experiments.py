@@ -140,7 +140,7 @@ def test_fig6_episode(tmp_path, cache):
         assert 0.25 < p["all"] < 5.0 and 0.25 < p["final_steps"] < 5.0, p
         assert (p["low_snr_steps"] is None) == (p["n_low_snr_steps"] == 0)
     # seed 0's first episodes are the figure's: at least the figure's low-SNR steps
-    assert a["per_seed"][0]["n_low_snr_steps"] >= int(low[:, :, :].any(-1).sum())
+    assert a["per_seed"][0]["n_low_snr_steps"] >= int(low.any(-1).sum())
     for name, v in a["over_seeds"].items():
         vals = np.array([p[name] for p in a["per_seed"] if p[name] is not None])
         np.testing.assert_allclose([v["mean"], v["se"]], [vals.mean(), vals.std(ddof=1) / np.sqrt(vals.size)],
