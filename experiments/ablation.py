@@ -43,10 +43,9 @@ from dpdjax.cliutil import INT32_SEED, OneLineParser, ranged, run_command
 from dpdjax.config import PRESETS, HParams, TrainConfig, config_to_dict, hparams_to_dict
 from dpdjax.evaluation import evaluate
 from dpdjax.plotting import new_figure
-from dpdjax.runio import atomic_write_json, atomic_write_text
 from dpdjax.timing import timed
 from dpdjax.train import make_train
-from experiments import stats
+from experiments import cli, stats
 
 NAME = "ablation"
 DEFAULT = "default"
@@ -189,12 +188,8 @@ def main(argv=None) -> dict:
                              "starts of the default map; vs_default: Welch's t-test over seeds, variant minus "
                              "default (positive: the literal choice ends with a larger bound)")
     md = table(rows, args.training, seeds, preset.config.eval_episodes)
-    atomic_write_text(out / f"{NAME}.md", md)
-    atomic_write_json(out / f"{NAME}.json", result)
     plot(out / f"{NAME}.png", rows, f"Ablation ({args.training} preset, {len(seeds)} seeds)")
-    print(md)
-    print(f"wrote {out / (NAME + '.json')}, {NAME}.md and {NAME}.png ({result['wall_s']['total']:.0f} s)")
-    return result
+    return cli.write_results(out, NAME, result, md, result["wall_s"]["total"])
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ from dpdjax.baselines.suite import SUITE_SEED
 from dpdjax.cliutil import INT32_SEED, OneLineParser, ranged
 from dpdjax.config import config_to_dict
 from dpdjax.evaluation import HELDOUT_MAP_SEED
-from dpdjax.runio import jsonable
+from dpdjax.runio import atomic_write_json, atomic_write_text, jsonable
 from experiments.presets import EXPERIMENT_PRESETS, ExperimentPreset
 from experiments.runs import TrainedRun, trained_runs
 
@@ -68,3 +68,13 @@ def meta(preset: ExperimentPreset, **extra) -> dict:
                 static_budget=jsonable(preset.static), seeds=list(preset.seeds), heldout_map_seed=HELDOUT_MAP_SEED,
                 static_seed=SUITE_SEED, fast_compile=preset.fast_compile, jax=jax.__version__,
                 device=str(jax.devices()[0]), **extra)
+
+
+def write_results(out: Path, name: str, result: dict, md: str, wall_s: float) -> dict:
+    """Write OUT/NAME.md and OUT/NAME.json (atomically), print the table and what was written
+    (the figure OUT/NAME.png is the caller's), and return ``result``."""
+    atomic_write_text(out / f"{name}.md", md)
+    atomic_write_json(out / f"{name}.json", result)
+    print(md)
+    print(f"wrote {out / (name + '.json')}, {name}.md and {name}.png ({wall_s:.1f} s)")
+    return result

@@ -37,7 +37,6 @@ from dpdjax.baselines.suite import SuiteResult, run_suite
 from dpdjax.cliutil import run_command
 from dpdjax.evaluation import CLUMP_M, heldout_worlds, min_separation, repeat_worlds
 from dpdjax.plotting import new_figure
-from dpdjax.runio import atomic_write_json, atomic_write_text
 from experiments import cli, stats
 from experiments.rollouts import default_worlds, evaluate_run
 from experiments.runs import VARIANT_LABELS, VARIANTS
@@ -250,12 +249,8 @@ def main(argv=None) -> dict:
         md += f"| {name} | {d['difference']:+.3f} | {d['standard_error']:.3f} | {t} | {p} |\n"
     result = dict(meta=cli.meta(preset, seeds_used=list(seeds)), worlds=results, messages=messages,
                   wall_s=time.perf_counter() - t0)
-    atomic_write_text(out / f"{NAME}.md", md)
-    atomic_write_json(out / f"{NAME}.json", result)
     plot(out / f"{NAME}.png", tables, f"Final error bounds ({preset.name} preset)")
-    print(md)
-    print(f"wrote {out / (NAME + '.json')}, {NAME}.md and {NAME}.png ({result['wall_s']:.1f} s)")
-    return result
+    return cli.write_results(out, NAME, result, md, result["wall_s"])
 
 
 if __name__ == "__main__":
