@@ -42,12 +42,11 @@ def curves(runs, key: str) -> np.ndarray:
 
 
 def claim_messages_beat_naive(final_comm: np.ndarray, final_naive: np.ndarray) -> dict:
-    """Difference of mean final returns (comm - naive), its standard error over seeds (Welch)
-    and the verdicts."""
-    d = float(final_comm.mean() - final_naive.mean())
-    var = lambda x: x.var(ddof=1) / x.size if x.size > 1 else 0.0
-    se = float(np.sqrt(var(final_comm) + var(final_naive)))
-    return dict(difference=d, standard_error=se, t_statistic=d / se if se > 0 else None,
+    """Difference of mean final returns (comm - naive), its standard error over seeds, Welch's
+    test (:func:`experiments.stats.welch`) and the verdicts."""
+    w = stats.welch(final_comm, final_naive)
+    d, se = w["difference"], w["standard_error"]
+    return dict(difference=d, standard_error=se, t_statistic=w["t"], welch=w,
                 messages_better=bool(d > 0), messages_better_by_2se=bool(d > 2 * se),
                 definition="mean over seeds of the final return (mean over the last 10% of updates), "
                            "comm minus naive; standard error sqrt(s_c^2/n_c + s_n^2/n_n), ddof=1")
@@ -134,7 +133,6 @@ def main(argv=None) -> dict:
         std_definition="std over seeds (ddof=1 in summaries; the curves' bands use ddof=0)",
         variants=per_variant,
         claim_i=dict(claim_messages_beat_naive(final["comm"], final["naive"]),
-                     welch=stats.welch(final["comm"], final["naive"]),
                      measured_on="training rollouts (sampled actions and messages): per seed, the mean "
                                  "episode return over the last 10% of updates"),
         claim_i_greedy=dict(welch=stats.welch(greedy["comm"], greedy["naive"]),
