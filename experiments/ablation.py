@@ -2,6 +2,7 @@
 literal choice, several seeds, the greedy policy's final bound with its standard error.
 
     python -m experiments.ablation --training smoke --out DIR [--seeds 0 1 2]
+    python -m experiments.ablation --training paper --runs runs --out DIR --variants "one-step target"
 
 Variants (one change each against the default trainer, ``dpdjax.config`` presets):
 
@@ -24,6 +25,14 @@ variant against the default (:func:`experiments.stats.welch`); a difference with
 reported as not separated. The training rollouts' final return (mean over the last 10% of
 updates) is listed beside it.
 
+Without ``--runs`` each pair trains in memory (``make_train``). With ``--runs RUNS`` each pair is
+a checkpointed run directory (:func:`experiments.runs.train_run_dir`: resumed after a kill, reused
+when finished), ``RUNS/<preset>_comm_s<seed>`` for the default (the directory
+``python -m dpdjax.train --preset <preset> --seed <seed> --out RUNS/<preset>_comm_s<seed>`` writes,
+so the retrained paper preset's runs are the default's) and
+``RUNS/<preset>_ablation_<variant>_s<seed>`` for the others; the greedy bound is the run's
+summary.json ``final_bound_m`` (the same ``evaluate`` on the same starts).
+
 Writes DIR/ablation.json, DIR/ablation.md and DIR/ablation.png.
 """
 
@@ -42,10 +51,12 @@ import numpy as np
 from dpdjax.cliutil import INT32_SEED, OneLineParser, ranged, run_command
 from dpdjax.config import PRESETS, HParams, TrainConfig, config_to_dict, hparams_to_dict
 from dpdjax.evaluation import evaluate
+from dpdjax.runio import metrics_arrays, read_run
 from dpdjax.plotting import new_figure
 from dpdjax.timing import timed
 from dpdjax.train import make_train
 from experiments import cli, stats
+from experiments.runs import train_run_dir
 
 NAME = "ablation"
 DEFAULT = "default"
@@ -102,6 +113,33 @@ def train_and_score(config: TrainConfig, hps: List[HParams], seeds: List[int], f
     return np.array(bounds).reshape(shape), np.array(returns).reshape(shape), walls
 
 
+def run_dir(runs: Path, training: str, name: str, seed: int) -> Path:
+    """The run directory of one (variant, seed) pair under ``runs`` (see the module docstring)."""
+    if name == DEFAULT:
+        return Path(runs) / f"{training}_comm_s{seed}"
+    slug = "".join(c if c.isalnum() else "_" for c in name).strip("_")
+    return Path(runs) / f"{training}_ablation_{slug}_s{seed}"
+
+
+def train_and_score_runs(config: TrainConfig, hps: List[HParams], names: List[str], seeds: List[int],
+                         runs: Path, training: str):
+    """:func:`train_and_score` through checkpointed run directories (trained, resumed or reused)."""
+    bounds, returns = [], []
+    walls = dict(train_s=0.0)
+    for h, name in zip(hps, names):
+        for s in seeds:
+            d = run_dir(runs, training, name, s)
+            print(f"  {name} seed {s}: {d}", flush=True)
+            train_run_dir(d, config, h, s, preset=training)
+            run = read_run(str(d))
+            bounds.append(float(run.summary["final_bound_m"]))
+            returns.append(stats.final_mean(metrics_arrays(run.metrics)["episode_return"]))
+            walls["train_s"] += float(run.summary["wall_time_s"])
+            print(f"  {name} seed {s}: greedy final bound {bounds[-1]:.3f} m", flush=True)
+    shape = (len(hps), len(seeds))
+    return np.array(bounds).reshape(shape), np.array(returns).reshape(shape), walls
+
+
 def verdict(w: dict) -> str:
     """How the variant compares with the default at 5% (lower bound is better)."""
     if w["p"] is None:
@@ -153,6 +191,9 @@ def main(argv=None) -> dict:
     p.add_argument("--seeds", type=ranged(int, *INT32_SEED), nargs="+", default=[0, 1, 2], help="training seeds")
     p.add_argument("--variants", nargs="+", choices=list(ABLATIONS), default=list(ABLATIONS),
                    help="variants to run (the default is always run)")
+    p.add_argument("--runs", default=None,
+                   help="train each (variant, seed) into a checkpointed run directory under RUNS (resumable; "
+                        "the default reuses RUNS/<preset>_comm_s<seed>)")
     p.add_argument("--fast-compile", action="store_true",
                    help="XLA backend optimisation level 0 (tests; timings not for reporting)")
     args = p.parse_args(argv)
@@ -165,7 +206,10 @@ def main(argv=None) -> dict:
     chosen = [n for n in ABLATIONS if n == DEFAULT or n in args.variants]
     for config, names in groups(preset.config, chosen):
         hps = [preset.hparams.replace(**ABLATIONS[n][1]) for n in names]
-        b, g, w = train_and_score(config, hps, seeds, args.fast_compile)
+        if args.runs is None:
+            b, g, w = train_and_score(config, hps, seeds, args.fast_compile)
+        else:
+            b, g, w = train_and_score_runs(config, hps, names, seeds, Path(args.runs), args.training)
         for i, n in enumerate(names):
             scored[n] = (b[i], g[i], config, hps[i])
         walls[" + ".join(names)] = w
@@ -182,7 +226,7 @@ def main(argv=None) -> dict:
         rows[name] = row
     result = dict(training_preset=args.training, seeds=seeds, eval_episodes=preset.config.eval_episodes,
                   train_config=config_to_dict(preset.config), hparams=hparams_to_dict(preset.hparams),
-                  rows=rows, fast_compile=args.fast_compile, jax=jax.__version__, device=str(jax.devices()[0]),
+                  rows=rows, fast_compile=args.fast_compile, runs=args.runs, jax=jax.__version__, device=str(jax.devices()[0]),
                   wall_s=dict(groups=walls, total=time.perf_counter() - t0),
                   definition="per seed: mean final-step bound of the greedy policy over the fixed evaluation "
                              "starts of the default map; vs_default: Welch's t-test over seeds, variant minus "

@@ -289,6 +289,10 @@ def test_ablation_groups_variants_by_program():
     assert {n for _, ns in groups for n in ns if not ablation.ABLATIONS[n][0]} == set(groups[0][1])
     assert ablation.verdict(dict(p=0.2, significant=False, difference=0.1)) == "not separated"
     assert ablation.verdict(dict(p=0.01, significant=True, difference=0.1)) == "literal choice worse"
+    # --runs: the default is the training CLI's directory; every variant has its own, per seed
+    dirs = {ablation.run_dir(Path("R"), "paper", n, s) for n in ablation.ABLATIONS for s in (0, 1)}
+    assert ablation.run_dir(Path("R"), "paper", ablation.DEFAULT, 3) == Path("R/paper_comm_s3")
+    assert len(dirs) == 2 * len(ablation.ABLATIONS)
 
 
 def test_ablation_runs_a_variant_and_tests_it_against_the_default(tmp_path):
