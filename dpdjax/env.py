@@ -34,12 +34,16 @@ import jax.numpy as jnp
 from flax import struct
 
 from dpdjax.crlb import error_bound
-from dpdjax.estimator import bearing_cosine, estimate_from_statistic, refine
+from dpdjax.estimator import DERIVATIVES, bearing_cosine, estimate_from_statistic, refine
+from dpdjax.fastmath import check_trig
 from dpdjax.physics import Scenario, World, sample_statistic
 
 Array = jax.Array
 
 N_AGENT_FEATURES = 7
+# The environment's fast path: polynomial phase factors and the closed-form Newton step
+# (benchmarks/breakdown.py times each against the reference; tests/test_env_fast.py compares).
+FAST_KERNELS = dict(trig="polynomial", tracker_derivatives="closed_form", materialize=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +60,15 @@ class EnvConfig:
       reset_resolution: grid spacing of the central DPD search at reset, m.
       n_track: Newton steps per env step for the warm-started DPD tracker.
       bound_cap: bounds are capped here before the log (m), keeping rewards finite.
+      trig: how the signal model's and the tracker's phase factors are computed: "xla"
+        (``jnp.exp``, the reference) or "polynomial" (:func:`dpdjax.fastmath.cis`, float32,
+        ~1e-7 absolute, cheaper on CPU).
+      tracker_derivatives: the tracker's Newton gradient and Hessian: "autodiff" (the
+        reference) or "closed_form" (:func:`dpdjax.estimator.neg_log_cost_derivatives`).
+      reset_refine: Newton steps after the reset's grid search.
+
+    ``EnvConfig().fast()`` is the same environment with the fast kernels
+    (:data:`FAST_KERNELS`): the same model and observations to rounding, not the same bits.
     """
 
     n_stations: int = 3
@@ -67,6 +80,10 @@ class EnvConfig:
     reset_resolution: float = 200.0
     n_track: int = 1
     bound_cap: float = 1e4
+    trig: str = "xla"
+    tracker_derivatives: str = "autodiff"
+    reset_refine: int = 6
+    materialize: bool = False
 
     def __post_init__(self):
         def bad(field, msg):
@@ -89,6 +106,15 @@ class EnvConfig:
             bad("n_track", f"must be an integer >= 0, got {self.n_track!r}")
         if not self.bound_cap > 1:
             bad("bound_cap", f"must be > 1 m, got {self.bound_cap!r}")
+        check_trig(self.trig)
+        if self.tracker_derivatives not in DERIVATIVES:
+            bad("tracker_derivatives", f"must be one of {DERIVATIVES}, got {self.tracker_derivatives!r}")
+        if not (isinstance(self.reset_refine, int) and self.reset_refine >= 0):
+            bad("reset_refine", f"must be an integer >= 0, got {self.reset_refine!r}")
+
+    def fast(self) -> "EnvConfig":
+        """This configuration with the fast kernels (:data:`FAST_KERNELS`)."""
+        return dataclasses.replace(self, **FAST_KERNELS)
 
     @property
     def n_actions(self) -> int:
@@ -140,6 +166,17 @@ class Observation:
 
     agents: Array
     central: Array
+
+
+def materialized(fn):
+    """``fn()``'s outputs, computed once and stored: the first trip of a two-trip loop (the
+    second passes the carry through). XLA's CPU fusion would otherwise recompute an expensive producer (here
+    the Threefry hash and erfinv of the normal draws) inside each of its consumers (the
+    features, the bearing and the tracker), about three times the sampling cost; loop outputs
+    cannot be fused into their consumers, and XLA removes ``optimization_barrier`` before
+    fusion on CPU."""
+    zeros = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(fn))
+    return jax.lax.fori_loop(0, 2, lambda i, carry: jax.lax.cond(i == 0, fn, lambda: carry), zeros)
 
 
 def action_displacements(config: EnvConfig) -> Array:
@@ -227,14 +264,18 @@ class LocationEnv:
     def sense(self, key: Array, world: World, truth: Scenario) -> Tuple[Array, Scenario]:
         """Sample what the stations intercept in the true scenario (their DPD statistics
         u [L, J, M]) and what they know (:func:`known_scenario`)."""
-        u, noise_hat = sample_statistic(key, truth)
+        if self.config.materialize:
+            u, noise_hat = materialized(lambda: sample_statistic(key, truth, self.config.trig))
+        else:
+            u, noise_hat = sample_statistic(key, truth, self.config.trig)
         return u, known_scenario(world, truth.stations, noise_hat)
 
     def track(self, u: Array, known: Scenario, estimate: Array, world: World) -> Array:
         """The central station's warm-started DPD tracker: ``n_track`` Newton steps from the last
         estimate [2] m (kept if the step fails)."""
         h = world.half_extent
-        new = refine(u, known, estimate, radius=200.0, n_iter=self.config.n_track, bounds=((-h, h), (-h, h)))
+        new = refine(u, known, estimate, radius=200.0, n_iter=self.config.n_track, bounds=((-h, h), (-h, h)),
+                     derivatives=self.config.tracker_derivatives, trig=self.config.trig)
         return jnp.where(jnp.all(jnp.isfinite(new)), new, estimate)
 
     def observe(self, u: Array, known: Scenario, t: Array, estimate: Array, world: World) -> Observation:
@@ -252,7 +293,7 @@ class LocationEnv:
         u, known = self.sense(k_sense, world, truth)
         h = world.half_extent
         estimate = estimate_from_statistic(u, known, bounds=((-h, h), (-h, h)),
-                                           resolution=self.config.reset_resolution, n_refine=6)
+                                           resolution=self.config.reset_resolution, n_refine=self.config.reset_refine)
         t = jnp.zeros((), jnp.int32)
         state = EnvState(stations=stations, estimate=estimate, t=t, bound=error_bound(truth))
         return self.observe(u, known, t, estimate, world), state

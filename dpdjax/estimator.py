@@ -28,12 +28,14 @@ import jax.numpy as jnp
 
 from dpdjax.physics import SPEED_OF_LIGHT, Scenario, element_offsets, synthesize, wavenumber
 from dpdjax.physics import MultiScenario, effective_energy, synthesize_multi, waveform_gram
+from dpdjax.fastmath import check_trig, phase_factor
 
 Array = jax.Array
 Bounds = Tuple[Tuple[float, float], Tuple[float, float]]
 
 DEFAULT_RESOLUTION = 100.0  # m; a quarter of the default range mainlobe c / (J df) = 468 m
 DEFAULT_N_REFINE = 10
+DERIVATIVES = ("autodiff", "closed_form")  # how refine computes the Newton step's gradient and Hessian
 
 
 def dpd_statistic(z: Array, scenario: Scenario) -> Array:
@@ -93,7 +95,7 @@ def cost_from_statistic(u: Array, scenario: Scenario, points: Array, method: str
     return _cost_weighted(y, scenario, points)
 
 
-def _ranges_and_steering(scenario: Scenario, points: Array) -> Tuple[Array, Array]:
+def _ranges_and_steering(scenario: Scenario, points: Array, trig: str = "xla") -> Tuple[Array, Array]:
     """Ranges r [G, L] m and conj(a_l(p)) [G, L, M] for candidate points [G, 2] (safe at r = 0)."""
     diff = points[:, None, :] - scenario.stations[None, :, :]  # [G, L, 2]
     sq = jnp.sum(diff * diff, axis=-1)
@@ -102,14 +104,20 @@ def _ranges_and_steering(scenario: Scenario, points: Array) -> Tuple[Array, Arra
     axis = jnp.stack([jnp.cos(scenario.array_angles), jnp.sin(scenario.array_angles)], -1)  # [L, 2]
     cos_theta = jnp.where(pos, jnp.sum(diff * axis[None], -1) / jnp.where(pos, r, 1.0), 0.0)  # [G, L]
     d = jnp.asarray(element_offsets(scenario.n_elements, scenario.carrier_hz), dtype=r.dtype)
-    steer_conj = jnp.exp(-1j * wavenumber(scenario.carrier_hz) * cos_theta[..., None] * d)  # [G, L, M]
+    if check_trig(trig) == "xla":
+        steer_conj = jnp.exp(-1j * wavenumber(scenario.carrier_hz) * cos_theta[..., None] * d)  # [G, L, M]
+    else:
+        steer_conj = phase_factor(-wavenumber(scenario.carrier_hz) * cos_theta[..., None] * d, trig)
     return r, steer_conj
 
 
-def _cost_weighted(y: Array, scenario: Scenario, points: Array) -> Array:
-    r, steer_conj = _ranges_and_steering(scenario, points)
+def _cost_weighted(y: Array, scenario: Scenario, points: Array, trig: str = "xla") -> Array:
+    r, steer_conj = _ranges_and_steering(scenario, points, trig)
     delay = r / SPEED_OF_LIGHT
-    phase = jnp.exp(1j * 2 * jnp.pi * delay[..., None] * scenario.freqs)  # exp(+i w_j tau) [G, L, J]
+    if trig == "xla":
+        phase = jnp.exp(1j * 2 * jnp.pi * delay[..., None] * scenario.freqs)  # exp(+i w_j tau) [G, L, J]
+    else:
+        phase = phase_factor(2 * jnp.pi * delay[..., None] * scenario.freqs, trig)
     t = jnp.einsum("glm,ljm->glj", steer_conj, y)
     beam = jnp.sum(phase * t, axis=-1)  # [G, L]
     return jnp.sum(jnp.real(beam) ** 2 + jnp.imag(beam) ** 2, axis=-1)
@@ -178,30 +186,103 @@ def grid_points(bounds: Bounds, resolution: float = DEFAULT_RESOLUTION) -> Tuple
 
 
 def refine(u: Array, scenario: Scenario, p0: Array, *, radius: float = DEFAULT_RESOLUTION,
-           n_iter: int = DEFAULT_N_REFINE, bounds: Bounds | None = None) -> Array:
+           n_iter: int = DEFAULT_N_REFINE, bounds: Bounds | None = None, derivatives: str = "autodiff",
+           trig: str = "xla") -> Array:
     """Local maximisation of eq. 14 from ``p0`` [2] m by trust-region Newton steps on log C.
 
     Each step is the Newton step when the Hessian of -log C is positive definite, a gradient
     step otherwise, clipped to the trust radius; a step is kept only if it increases C (the
     radius then doubles, else it shrinks by 4). Used after the grid search and, warm-started,
     by the environment to track the emitter step by step.
+
+    ``derivatives`` (static): "autodiff" (``jax.grad`` and ``jax.hessian`` of -log C; the
+    reference) or "closed_form" (:func:`neg_log_cost_derivatives`: the same gradient and
+    Hessian from six weighted sums per station, equal to rounding). ``trig`` (static): how
+    the phase factors are computed, as in :func:`dpdjax.physics.station_response`.
     """
     return _refine_weighted(_weighted_statistic(u, scenario), scenario, p0, radius=radius, n_iter=n_iter,
-                            bounds=bounds)
+                            bounds=bounds, derivatives=derivatives, trig=trig)
+
+
+def neg_log_cost_derivatives(u: Array, scenario: Scenario, p: Array, trig: str = "xla"
+                             ) -> Tuple[Array, Array, Array]:
+    """-log C(p) of eq. 14 at one point p [2] m, its gradient [2] (1/m) and Hessian [2, 2] (1/m^2),
+    in closed form (docs/design.md section 3, "Newton step in closed form")."""
+    return _neg_log_derivatives_weighted(_weighted_statistic(u, scenario), scenario, p, trig)
+
+
+def _neg_log_derivatives_weighted(y: Array, scenario, p: Array, trig: str = "xla") -> Tuple[Array, Array, Array]:
+    """:func:`neg_log_cost_derivatives` on the weighted statistic y [L,J,M].
+
+    Per station l, with r the range, e the unit vector from the station to p, a the array
+    axis, c = a.e the direction cosine, k_j = w_j / c0 and q_m = kappa d_m, each term of the
+    beam b_l = sum_jm exp(i phi_jm) y_ljm has phase phi_jm = k_j r - q_m c, so
+
+        grad b = i (S_k grad r - S_q grad c),
+        hess b = i (S_k hess r - S_q hess c) - (S_kk rr' - S_kq (rc' + cr') + S_qq cc'),
+
+    with S_w = sum_jm w_jm exp(i phi_jm) y_ljm for the weights w in {1, k, q, kk, kq, qq},
+    grad r = e, hess r = (I - ee')/r, grad c = (a - c e)/r,
+    hess c = (3c ee' - (ae' + ea') - c I)/r^2. Then C = sum_l |b_l|^2,
+    grad C = 2 sum Re(conj(b) grad b), hess C = 2 sum Re(conj(grad b) grad b' + conj(b) hess b),
+    and -log C has gradient -grad C / C and Hessian -hess C / C + grad C grad C' / C^2.
+    A point on a station (r = 0) is treated as 1 m from it along +x.
+    """
+    dtype = p.dtype
+    diff = p[None, :] - scenario.stations  # [L, 2]
+    r = jnp.sqrt(jnp.sum(diff * diff, axis=-1))
+    on = r == 0
+    r = jnp.where(on, 1.0, r)
+    e = jnp.where(on[:, None], jnp.array([1.0, 0.0], dtype), diff / r[:, None])  # [L, 2]
+    a = jnp.stack([jnp.cos(scenario.array_angles), jnp.sin(scenario.array_angles)], -1)  # [L, 2]
+    c = jnp.sum(a * e, axis=-1)  # [L]
+    q = (wavenumber(scenario.carrier_hz) * jnp.asarray(element_offsets(scenario.n_elements, scenario.carrier_hz),
+                                                         dtype))  # [M] rad
+    k = (2 * jnp.pi / SPEED_OF_LIGHT) * scenario.freqs.astype(dtype)  # [J] rad/m
+    steer = phase_factor(-c[:, None] * q[None, :], trig)  # [L, M]
+    sy = steer[:, None, :] * y  # [L, J, M]; element-wise products and sums, not tiny batched GEMMs
+    t0, tq, tqq = jnp.sum(sy, -1), jnp.sum(sy * q, -1), jnp.sum(sy * (q * q), -1)
+    ph = phase_factor(r[:, None] * k[None, :], trig)  # [L, J]
+    pk = ph * k
+    s0, sk, skk = jnp.sum(ph * t0, -1), jnp.sum(pk * t0, -1), jnp.sum(pk * k * t0, -1)
+    sq, skq, sqq = jnp.sum(ph * tq, -1), jnp.sum(pk * tq, -1), jnp.sum(ph * tqq, -1)
+    eye = jnp.eye(2, dtype=dtype)
+    ee = e[:, :, None] * e[:, None, :]
+    ae = a[:, :, None] * e[:, None, :]
+    gr, hr = e, (eye - ee) / r[:, None, None]
+    gc = (a - c[:, None] * e) / r[:, None]
+    hc = (3 * c[:, None, None] * ee - ae - jnp.swapaxes(ae, 1, 2) - c[:, None, None] * eye) / (r * r)[:, None, None]
+    outer = lambda x, z: x[:, :, None] * z[:, None, :]
+    gb = 1j * (sk[:, None] * gr - sq[:, None] * gc)  # [L, 2]
+    hb = (1j * (sk[:, None, None] * hr - sq[:, None, None] * hc)
+          - (skk[:, None, None] * outer(gr, gr) - skq[:, None, None] * (outer(gr, gc) + outer(gc, gr))
+             + sqq[:, None, None] * outer(gc, gc)))
+    cost = jnp.sum(jnp.real(s0) ** 2 + jnp.imag(s0) ** 2)
+    grad_c = 2 * jnp.sum(jnp.real(jnp.conj(s0)[:, None] * gb), 0)
+    hess_c = 2 * jnp.sum(jnp.real(jnp.conj(gb)[:, :, None] * gb[:, None, :] + jnp.conj(s0)[:, None, None] * hb), 0)
+    cost_t = cost + jnp.finfo(dtype).tiny
+    f = -jnp.log(cost_t)
+    g = -grad_c / cost_t
+    h = -hess_c / cost_t + grad_c[:, None] * grad_c[None, :] / (cost_t * cost_t)
+    return f, g, h
 
 
 def _refine_weighted(y: Array, scenario, p0: Array, *, radius: float, n_iter: int,
-                     bounds: Bounds | None) -> Array:
+                     bounds: Bounds | None, derivatives: str = "autodiff", trig: str = "xla") -> Array:
     """:func:`refine` on the weighted statistic y [L,J,M] (reads only the array and bin fields)."""
-    neg_log = lambda p: -jnp.log(_cost_weighted(y, scenario, p[None])[0] + jnp.finfo(p.dtype).tiny)
-    grad_hess = jax.value_and_grad(neg_log)
-    hess = jax.hessian(neg_log)
+    if derivatives not in DERIVATIVES:
+        raise ValueError(f"derivatives: must be one of {DERIVATIVES}, got {derivatives!r}")
+    neg_log = lambda p: -jnp.log(_cost_weighted(y, scenario, p[None], trig)[0] + jnp.finfo(p.dtype).tiny)
+    if derivatives == "autodiff":
+        grad_fn, hess_fn = jax.grad(neg_log), jax.hessian(neg_log)
+        derivs = lambda p: (grad_fn(p), hess_fn(p))
+    else:
+        derivs = lambda p: _neg_log_derivatives_weighted(y, scenario, p, trig)[1:]
     radius = jnp.asarray(radius, p0.dtype)
 
     def body(_, carry):
         p, fp, rad = carry
-        _, g = grad_hess(p)
-        h = hess(p)
+        g, h = derivs(p)
         det = h[0, 0] * h[1, 1] - h[0, 1] * h[1, 0]
         pd = (h[0, 0] > 0) & (det > 0)
         det_safe = jnp.where(pd, det, 1.0)

@@ -34,6 +34,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from dpdjax import rng
+from dpdjax.fastmath import cis, check_trig
+
 Array = jax.Array
 
 SPEED_OF_LIGHT = 299_792_458.0  # m/s
@@ -119,7 +122,7 @@ def wavenumber(carrier_hz: float) -> float:
 
 
 def station_response(station: Array, array_angle: Array, point: Array, freqs: Array, *,
-                     n_elements: int, carrier_hz: float) -> Array:
+                     n_elements: int, carrier_hz: float, trig: str = "xla") -> Array:
     """Noise-free array-and-delay response of one station to a source at ``point``.
 
     gamma[j, m] = a(point)[m] exp(-i w_j tau(point)), the station's block of the paper's
@@ -130,6 +133,8 @@ def station_response(station: Array, array_angle: Array, point: Array, freqs: Ar
       array_angle: [] rad, ULA axis psi_l.
       point: [2] m, source position p.
       freqs: [J] Hz, baseband bin frequencies.
+      trig: static, how the phase factors are computed: "xla" (``jnp.exp``; the reference) or
+        "polynomial" (:func:`dpdjax.fastmath.cis`, float32, ~1e-7 absolute).
     Returns:
       [J, M] complex.
     """
@@ -137,9 +142,13 @@ def station_response(station: Array, array_angle: Array, point: Array, freqs: Ar
     axis = jnp.stack([jnp.cos(array_angle), jnp.sin(array_angle)])
     cos_theta = jnp.dot(axis, e)
     d = jnp.asarray(element_offsets(n_elements, carrier_hz), dtype=r.dtype)
-    steer = jnp.exp(1j * wavenumber(carrier_hz) * d * cos_theta)  # [M]
     delay = r / SPEED_OF_LIGHT
-    phase = jnp.exp(-1j * 2.0 * jnp.pi * freqs * delay)  # [J]
+    if check_trig(trig) == "xla":
+        steer = jnp.exp(1j * wavenumber(carrier_hz) * d * cos_theta)  # [M]
+        phase = jnp.exp(-1j * 2.0 * jnp.pi * freqs * delay)  # [J]
+    else:
+        steer = cis(wavenumber(carrier_hz) * d * cos_theta)
+        phase = cis(-2.0 * jnp.pi * freqs * delay)
     return phase[:, None] * steer[None, :]
 
 
@@ -260,11 +269,12 @@ def broadside_angles(stations: Array, target: Array) -> Array:
     return jnp.arctan2(y, x) + jnp.pi / 2
 
 
-def response(scenario: Scenario, point: Array) -> Array:
-    """Gamma for all stations at ``point``: [L, J, M] complex (eq. 8 without the gains)."""
+def response(scenario: Scenario, point: Array, trig: str = "xla") -> Array:
+    """Gamma for all stations at ``point``: [L, J, M] complex (eq. 8 without the gains);
+    ``trig`` as in :func:`station_response`."""
     fn = lambda st, ang: station_response(st, ang, point, scenario.freqs,
                                           n_elements=scenario.n_elements,
-                                          carrier_hz=scenario.carrier_hz)
+                                          carrier_hz=scenario.carrier_hz, trig=trig)
     return jax.vmap(fn)(scenario.stations, scenario.array_angles)
 
 
@@ -280,7 +290,7 @@ def synthesize(key: Array, scenario: Scenario) -> Array:
     kr, ki = jax.random.split(key)
     real_dtype = jnp.real(mu).dtype
     scale = jnp.sqrt(scenario.noise_var / 2.0)[:, None, None, None].astype(real_dtype)
-    noise = scale * (jax.random.normal(kr, mu.shape, real_dtype) + 1j * jax.random.normal(ki, mu.shape, real_dtype))
+    noise = scale * (rng.normal(kr, mu.shape, real_dtype) + 1j * rng.normal(ki, mu.shape, real_dtype))
     return mu + noise
 
 
@@ -521,7 +531,7 @@ class World:
         return jnp.clip(p, -self.half_extent, self.half_extent)
 
 
-def sample_statistic(key: Array, scenario: Scenario) -> Tuple[Array, Array]:
+def sample_statistic(key: Array, scenario: Scenario, trig: str = "xla") -> Tuple[Array, Array]:
     """Draw the DPD statistic and the noise estimate directly from their exact distributions.
 
     Equivalent in distribution to ``dpdjax.estimator.dpd_statistic(synthesize(key, sc), sc)``
@@ -532,17 +542,20 @@ def sample_statistic(key: Array, scenario: Scenario) -> Tuple[Array, Array]:
 
     where R_l = sum_jkm |z - s u|^2 is the least-squares residual, independent of u.
 
+    The normal draws come from :func:`dpdjax.rng.normal` (the same numbers as
+    ``jax.random.normal``, cheaper on CPU); ``trig`` is :func:`station_response`'s.
+
     Returns:
       (u [L, J, M] complex, sigma_hat^2 [L]). Needs K >= 2 for the noise estimate.
     """
     L, J, K, M = scenario.n_stations, scenario.n_bins, scenario.n_snapshots, scenario.n_elements
     k_u, k_r = jax.random.split(key)
-    mean = scenario.gains[:, None, None] * response(scenario, scenario.emitter)  # [L, J, M]
+    mean = scenario.gains[:, None, None] * response(scenario, scenario.emitter, trig)  # [L, J, M]
     real_dtype = jnp.real(mean).dtype
     s_j = jnp.sum(jnp.abs(scenario.waveform) ** 2, axis=-1).astype(real_dtype)
     scale = jnp.sqrt(scenario.noise_var[:, None, None] / (2 * s_j[None, :, None]))
     ku1, ku2 = jax.random.split(k_u)
-    noise = scale * (jax.random.normal(ku1, mean.shape, real_dtype) + 1j * jax.random.normal(ku2, mean.shape, real_dtype))
+    noise = scale * (rng.normal(ku1, mean.shape, real_dtype) + 1j * rng.normal(ku2, mean.shape, real_dtype))
     dof = max(K - 1, 1) * J * M
     resid = scenario.noise_var * jax.random.gamma(k_r, float(dof), (L,), real_dtype)
     return mean + noise, resid / dof
@@ -768,7 +781,7 @@ def synthesize_multi(key: Array, ms: MultiScenario) -> Array:
     kr, ki = jax.random.split(key)
     real_dtype = jnp.real(mu).dtype
     scale = jnp.sqrt(ms.noise_var / 2.0)[:, None, None, None].astype(real_dtype)
-    noise = scale * (jax.random.normal(kr, mu.shape, real_dtype) + 1j * jax.random.normal(ki, mu.shape, real_dtype))
+    noise = scale * (rng.normal(kr, mu.shape, real_dtype) + 1j * rng.normal(ki, mu.shape, real_dtype))
     return mu + noise
 
 
@@ -807,7 +820,7 @@ def sample_statistic_multi(key: Array, ms: MultiScenario) -> Tuple[Array, Array]
     real_dtype = jnp.real(mean).dtype
     chol = statistic_noise_factor(ms.waveforms).astype(mean.dtype)  # [J, H, H]
     ku1, ku2 = jax.random.split(k_u)
-    white = (jax.random.normal(ku1, mean.shape, real_dtype) + 1j * jax.random.normal(ku2, mean.shape, real_dtype))
+    white = (rng.normal(ku1, mean.shape, real_dtype) + 1j * rng.normal(ku2, mean.shape, real_dtype))
     scale = jnp.sqrt(ms.noise_var / 2.0).astype(real_dtype)[None, :, None, None]
     noise = scale * jnp.einsum("jhg,gljm->hljm", chol, white)
     dof = max(K - H, 1) * J * M

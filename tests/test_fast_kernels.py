@@ -1,0 +1,144 @@
+"""The environment's fast path against its reference: the same random numbers (dpdjax.rng), phase
+factors to 1e-7 (dpdjax.fastmath), the closed-form Newton step against autodiff, and the fast
+environment's episodes against the reference environment's on the same keys."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dpdjax import rng
+from dpdjax.env import FAST_KERNELS, EnvConfig, LocationEnv, known_scenario, materialized
+from dpdjax.estimator import cost_from_statistic, neg_log_cost_derivatives, refine
+from dpdjax.fastmath import CIS_MAX_ABS, cis, sincos
+from dpdjax.physics import World, response, sample_statistic
+
+KEYS = [jax.random.PRNGKey(0), jax.random.PRNGKey(2 ** 31 + 7), jax.random.key(11)]
+SHAPES = [(), (5,), (3, 32, 4), (0,), (7, 1, 3), (2, 3, 32, 4)]
+
+
+@pytest.mark.parametrize("k", range(len(KEYS)))
+def test_rng_draws_are_jax_random_bit_for_bit(k):
+    key = KEYS[k]
+    for shape in SHAPES:
+        assert (rng.bits(key, shape) == jax.random.bits(key, shape)).all(), shape
+        for lo, hi in [(0.0, 1.0), (-2.0, 5.0)]:
+            np.testing.assert_array_equal(rng.uniform(key, shape, minval=lo, maxval=hi),
+                                          jax.random.uniform(key, shape, minval=lo, maxval=hi))
+        np.testing.assert_array_equal(rng.normal(key, shape), jax.random.normal(key, shape))
+
+
+def test_rng_inside_jit_and_vmap_and_its_fallbacks():
+    keys = jax.random.split(jax.random.PRNGKey(5), 64)
+    ours = jax.jit(jax.vmap(lambda k: rng.normal(k, (3, 32, 4))))(keys)
+    theirs = jax.jit(jax.vmap(lambda k: jax.random.normal(k, (3, 32, 4))))(keys)
+    np.testing.assert_array_equal(ours, theirs)
+    rbg = jax.random.key(3, impl="rbg")  # another implementation: handed to jax.random
+    np.testing.assert_array_equal(rng.normal(rbg, (4,)), jax.random.normal(rbg, (4,)))
+    np.testing.assert_array_equal(rng.normal(KEYS[0], (4,), jnp.float16), jax.random.normal(KEYS[0], (4,), jnp.float16))
+
+
+def test_cis_accuracy_over_its_stated_range():
+    rs = np.random.default_rng(0)
+    x = np.concatenate([rs.uniform(-CIS_MAX_ABS, CIS_MAX_ABS, 100_000), rs.uniform(-10, 10, 100_000),
+                        np.arange(-64, 65) * np.pi / 4, [0.0, -0.0, 1e-30]]).astype(np.float32)
+    z = np.asarray(jax.jit(cis)(jnp.asarray(x)))
+    err = np.abs(z - np.exp(1j * x.astype(np.float64)))
+    assert err.max() <= 1e-7, err.max()
+    s, c = sincos(jnp.asarray(x))
+    assert np.all(np.abs(np.asarray(s) ** 2 + np.asarray(c) ** 2 - 1) < 1e-6)
+    x64 = np.linspace(-3, 3, 7)
+    np.testing.assert_array_equal(np.asarray(cis(jnp.asarray(x64, jnp.float32).astype(jnp.float32))).shape, (7,))
+
+
+def test_closed_form_newton_terms_equal_autodiff(x64):
+    world = World.default()
+    env = LocationEnv(EnvConfig())
+    n = 12
+    ks = jax.random.split(jax.random.PRNGKey(0), 3 * n).reshape(3, n, 2)
+
+    def errors(k_start, k_noise, k_point):
+        st = env.sample_starts(k_start, world).astype(jnp.float64) * 0.5
+        truth = world.scenario(st)
+        u, nh = sample_statistic(k_noise, truth)
+        known = known_scenario(world, truth.stations, nh)
+        p = jnp.array([30.0, -40.0]) + 300 * jax.random.normal(k_point, (2,), jnp.float64)
+        neg_log = lambda q: -jnp.log(cost_from_statistic(u, known, q[None])[0])
+        ours = neg_log_cost_derivatives(u, known, p)
+        ref = (neg_log(p), jax.grad(neg_log)(p), jax.hessian(neg_log)(p))
+        return jnp.stack([jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b)) for a, b in zip(ours, ref)])
+
+    worst = float(jnp.max(jax.jit(jax.vmap(errors))(*ks)))
+    assert worst < 1e-9, worst
+
+
+def test_refine_closed_form_and_polynomial_trig_track_like_the_reference():
+    world = World.default()
+    env = LocationEnv(EnvConfig())
+    h = world.half_extent
+    keys = jax.random.split(jax.random.PRNGKey(3), 64)
+    st = jax.vmap(env.sample_starts, in_axes=(0, None))(keys, world)
+    u, known = jax.vmap(lambda k, s: env.sense(k, world, world.scenario(s)))(keys, st)
+    p0 = jnp.tile(jnp.array([150.0, -120.0]), (64, 1))
+    run = lambda **kw: jax.jit(jax.vmap(lambda u, k, p: refine(u, k, p, radius=200.0, n_iter=3,
+                                                                bounds=((-h, h), (-h, h)), **kw)))(u, known, p0)
+    ref = run()
+    for kw in [dict(derivatives="closed_form"), dict(trig="polynomial"), dict(derivatives="closed_form", trig="polynomial")]:
+        d = jnp.linalg.norm(run(**kw) - ref, axis=-1)  # metres: float32 rounding (a step accepted on one
+        assert float(jnp.median(d)) < 5e-3 and float(jnp.max(d)) < 1.0, kw  # side of the test, rejected on the other)
+    assert float(jnp.max(jnp.abs(ref - p0))) > 10.0  # the steps moved
+
+
+def test_polynomial_response_matches_the_reference():
+    world = World.default()
+    sc = world.scenario(jnp.array([[3000.0, 200.0], [-2500.0, 3100.0], [400.0, -4200.0]]))
+    np.testing.assert_allclose(response(sc, sc.emitter, "polynomial"), response(sc, sc.emitter), atol=3e-6)
+    u_ref, n_ref = sample_statistic(jax.random.PRNGKey(0), sc)
+    u_fast, n_fast = sample_statistic(jax.random.PRNGKey(0), sc, "polynomial")
+    np.testing.assert_array_equal(n_fast, n_ref)  # the same draws
+    np.testing.assert_allclose(u_fast, u_ref, atol=1e-5 * float(jnp.max(jnp.abs(u_ref))))
+
+
+def test_materialized_returns_the_function_values():
+    fn = lambda: (jnp.arange(3.0) * 2, {"a": jnp.ones((2, 2), jnp.int32)})
+    out = jax.jit(lambda: materialized(fn))()
+    np.testing.assert_array_equal(out[0], fn()[0])
+    np.testing.assert_array_equal(out[1]["a"], fn()[1]["a"])
+
+
+def test_fast_environment_follows_the_reference_on_the_same_keys():
+    """Same keys, same actions: the geometry and hence the reward are identical; observations
+    and the tracked estimate agree to rounding over a whole episode."""
+    cfg = EnvConfig(t_max=15)
+    fast = cfg.fast()
+    assert all(getattr(fast, k) == v for k, v in FAST_KERNELS.items())
+    n = 16
+
+    def episode(config):
+        env = LocationEnv(config)
+        params = env.default_params()
+        obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), n), params)
+
+        def body(state, k):
+            ka, ks = jax.random.split(k)
+            a = jax.random.randint(ka, (n, config.n_stations), 0, config.n_actions)
+            obs, state, r, done, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(jax.random.split(ks, n), state, a,
+                                                                                  params)
+            return state, (r, obs.agents, obs.central, state.estimate)
+        return jax.jit(lambda s: jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(1), config.t_max))[1])(state)
+
+    r0, a0, c0, e0 = episode(cfg)
+    r1, a1, c1, e1 = episode(fast)
+    np.testing.assert_array_equal(r1, r0)
+    np.testing.assert_allclose(a1, a0, atol=2e-3)
+    np.testing.assert_allclose(c1, c0, atol=2e-3)
+    assert float(jnp.max(jnp.abs(e1 - e0))) < 2.0  # metres, over 15 tracked steps
+    assert float(jnp.mean(jnp.abs(e1 - e0))) < 0.1
+
+
+@pytest.mark.parametrize("field,value", [("trig", "fast"), ("tracker_derivatives", "numeric"), ("reset_refine", -1)])
+def test_fast_path_fields_are_checked(field, value):
+    with pytest.raises(ValueError, match=field):
+        EnvConfig(**{field: value})
