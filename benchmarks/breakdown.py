@@ -9,6 +9,9 @@ best-of-N after compilation (:func:`dpdjax.timing.best_of`):
 * env step: ``env.move``, ``world.scenario``, ``env.sense``, ``env.track``, ``env.observe``,
   ``env.reward(error_bound(...))`` and the step's info, then the whole ``env.step``, and
   ``env.reset`` amortised over an episode;
+* fast-path candidates: the reference environment, each of ``dpdjax.env.FAST_KERNELS`` alone
+  and all of them, as whole random-policy rollouts timed in interleaved rounds, and the normal
+  draws by ``jax.random.normal`` against ``dpdjax.rng.normal``;
 * update: ``dpdjax.train.rollout`` (and, inside it, the environment alone,
   ``dpdjax.env.random_rollout``, and the policy networks alone), ``compute_targets``, one
   ``gradient_step`` on one minibatch (an update does n_epochs x n_minibatches of them), and the
@@ -26,6 +29,7 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
+import dataclasses
 import datetime
 import sys
 from typing import Dict, List
@@ -36,7 +40,8 @@ import jax.numpy as jnp
 from dpdjax.cliutil import OneLineParser, ranged, run_command
 from dpdjax.config import PRESETS
 from dpdjax.crlb import error_bound
-from dpdjax.env import EnvConfig, LocationEnv, random_rollout
+from dpdjax import rng
+from dpdjax.env import FAST_KERNELS, EnvConfig, LocationEnv, random_rollout
 from dpdjax.runio import atomic_write_json
 from dpdjax.timing import best_of
 from dpdjax.train import (SAMPLE, compute_targets, gradient_step, init_carry, init_runner, make_chunk,
@@ -106,6 +111,56 @@ def profile_env_step(n_envs: int, repeats: int) -> List[Dict]:
 
 
 # ---------------------------------------------------------------------------------------
+# THE ENVIRONMENT'S FAST-PATH CANDIDATES, ONE BY ONE AGAINST THE REFERENCE
+# ---------------------------------------------------------------------------------------
+def env_candidates(env_config: EnvConfig) -> Dict[str, EnvConfig]:
+    """The reference configuration, each fast kernel alone, and all of them (``.fast()``)."""
+    out = {"reference": env_config}
+    for field, value in FAST_KERNELS.items():
+        out[f"{field}={value}"] = dataclasses.replace(env_config, **{field: value})
+    out["fast (all of them)"] = env_config.fast()
+    return out
+
+
+def profile_candidates(n_envs: int, steps: int, repeats: int, env_config: EnvConfig = EnvConfig()) -> List[Dict]:
+    """env-steps/s of a ``steps``-step random-policy rollout (:func:`dpdjax.env.random_rollout`:
+    reset, steps, observations and rewards consumed) for each of :func:`env_candidates`, all
+    compiled first and then timed in interleaved rounds in this process; plus the normal draws
+    of one step by ``jax.random.normal`` (the reference) and by :func:`dpdjax.rng.normal`
+    (the same numbers). Ratios are against the reference measured in the same rounds."""
+    programs = {}
+    for name, cfg in env_candidates(env_config).items():
+        env = LocationEnv(cfg)
+        params = env.default_params()
+        programs[name] = jax.jit(lambda k, env=env, params=params: random_rollout(env, params, k, n_envs=n_envs,
+                                                                                    steps=steps))
+    L, J, M = env_config.n_stations, 32, 4
+    keys = jax.random.split(jax.random.PRNGKey(2), n_envs)
+    draws = {"normal draws of one step [2, L, J, M]: jax.random.normal": (
+                 jax.jit(jax.vmap(lambda k: jax.random.normal(k, (2, L, J, M)))), keys),
+             "normal draws of one step [2, L, J, M]: dpdjax.rng.normal (same numbers)": (
+                 jax.jit(jax.vmap(lambda k: rng.normal(k, (2, L, J, M)))), keys)}
+    key = jax.random.PRNGKey(1)
+    best = {}
+    for _ in range(repeats):  # interleaved rounds: load changes hit every candidate alike
+        for name, fn in programs.items():
+            best[name] = min(best.get(name, (float("inf"),) * 2), best_of(fn, key, repeats=1))
+        for name, (fn, arg) in draws.items():
+            best[name] = min(best.get(name, (float("inf"),) * 2), best_of(fn, arg, repeats=1))
+    ref = best["reference"][0]
+    ref_draw = best[next(iter(draws))][0]
+    rows = []
+    for name in list(programs) + list(draws):
+        w, c = best[name]
+        is_env = name in programs
+        rows.append(dict(candidate=name, seconds=w, cpu_seconds=c,
+                         env_steps_per_s=n_envs * steps / w if is_env else None,
+                         us_per_env_step=1e6 * w / (n_envs * (steps if is_env else 1)),
+                         speedup_vs_reference=(ref if is_env else ref_draw) / w))
+    return rows
+
+
+# ---------------------------------------------------------------------------------------
 # ONE PAPER-PRESET UPDATE
 # ---------------------------------------------------------------------------------------
 def profile_update(preset: str, repeats: int) -> List[Dict]:
@@ -171,14 +226,21 @@ def main(argv=None) -> int:
     n_envs, preset = (64, "test") if a.quick else (a.n_envs, a.preset)
     load0 = os.getloadavg()
     env_rows = profile_env_step(n_envs, a.repeats)
+    steps = 10 if a.quick else 100
+    cand_rows = profile_candidates(n_envs, steps, a.repeats, PRESETS[preset].config.env)
     upd_rows = profile_update(preset, max(2, a.repeats - 2))
     result = dict(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                   device=str(jax.devices()[0]), jax=jax.__version__, cpu_count=os.cpu_count(),
                   loadavg_start=list(load0), loadavg_end=list(os.getloadavg()), n_envs=n_envs, preset=preset,
-                  env_step=env_rows, update=upd_rows)
+                  env_step=env_rows, update=upd_rows, env_candidates=cand_rows, candidate_steps=steps)
     print_profile(f"env.step, vmapped over {n_envs} episodes (best of {a.repeats}; % of the whole step, "
                   "per env-step):", env_rows, True)
     print_profile(f"{preset} preset update (% of the whole update):", upd_rows, False)
+    print(f"\nfast-path candidates ({n_envs} episodes x {steps} steps, random policy; best of {a.repeats} "
+          "interleaved rounds):")
+    for r in cand_rows:
+        rate = f"{r['env_steps_per_s']:>10,.0f} env-steps/s" if r["env_steps_per_s"] else " " * 22
+        print(f"  {r['candidate']:<74} {rate} {r['us_per_env_step']:8.2f} us  x{r['speedup_vs_reference']:.2f}")
     print(f"\nload average {load0[0]:.2f} -> {result['loadavg_end'][0]:.2f}")
     atomic_write_json(a.out, result, indent=1)
     print(f"wrote {a.out}")

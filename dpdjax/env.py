@@ -293,7 +293,8 @@ class LocationEnv:
         u, known = self.sense(k_sense, world, truth)
         h = world.half_extent
         estimate = estimate_from_statistic(u, known, bounds=((-h, h), (-h, h)),
-                                           resolution=self.config.reset_resolution, n_refine=self.config.reset_refine)
+                                           resolution=self.config.reset_resolution, n_refine=self.config.reset_refine,
+                                           trig=self.config.trig, derivatives=self.config.tracker_derivatives)
         t = jnp.zeros((), jnp.int32)
         state = EnvState(stations=stations, estimate=estimate, t=t, bound=error_bound(truth))
         return self.observe(u, known, t, estimate, world), state

@@ -81,18 +81,20 @@ def _weighted_statistic(u: Array, scenario: Scenario) -> Array:
     return u * energy[None, :, None] / jnp.sqrt(scenario.noise_var)[:, None, None]
 
 
-def cost_from_statistic(u: Array, scenario: Scenario, points: Array, method: str = "direct") -> Array:
+def cost_from_statistic(u: Array, scenario: Scenario, points: Array, method: str = "direct",
+                        trig: str = "xla") -> Array:
     """Eq. 14 cost C(p) for a precomputed statistic u [L,J,M] at points [G,2] -> [G].
 
     method "direct": the exact sum over bins, O(G L J M). "fft": the FFT delay table with
     linear interpolation, O(G L M + L M N log N), ~0.5% accurate; needs uniform bins.
+    ``trig``: how phase factors are computed (:func:`dpdjax.fastmath.phase_factor`).
     """
     y = _weighted_statistic(u, scenario)
     if method == "fft":
-        return _cost_weighted_fft(y, scenario, points)
+        return _cost_weighted_fft(y, scenario, points, trig=trig)
     if method != "direct":
         raise ValueError(f"method: must be 'direct' or 'fft', got {method!r}")
-    return _cost_weighted(y, scenario, points)
+    return _cost_weighted(y, scenario, points, trig)
 
 
 def _ranges_and_steering(scenario: Scenario, points: Array, trig: str = "xla") -> Tuple[Array, Array]:
@@ -134,7 +136,7 @@ def delay_table(y: Array, oversample: int = 16) -> Array:
     return n * jnp.fft.ifft(y, n=n, axis=1)
 
 
-def _cost_weighted_fft(y: Array, scenario: Scenario, points: Array, oversample: int = 16) -> Array:
+def _cost_weighted_fft(y: Array, scenario: Scenario, points: Array, oversample: int = 16, trig: str = "xla") -> Array:
     """Eq. 14 from the FFT delay table with linear interpolation: O(G L M) after O(L M N log N).
 
     The common phase exp(i 2 pi freqs[0] tau_l) of station l cancels in |.|^2, so only the
@@ -144,7 +146,7 @@ def _cost_weighted_fft(y: Array, scenario: Scenario, points: Array, oversample: 
     table = delay_table(y, oversample)  # [L, N, M]
     L, n, M = table.shape
     df = scenario.freqs[1] - scenario.freqs[0] if scenario.n_bins > 1 else jnp.asarray(1.0, points.dtype)
-    r, steer_conj = _ranges_and_steering(scenario, points)
+    r, steer_conj = _ranges_and_steering(scenario, points, trig)
     x = jnp.mod(r / SPEED_OF_LIGHT * df * n, n)  # fractional table index [G, L]
     i0 = jnp.floor(x).astype(jnp.int32)
     frac = (x - i0)[..., None]
@@ -335,13 +337,17 @@ def estimate(z: Array, scenario: Scenario, *, bounds: Bounds,
 
 def estimate_from_statistic(u: Array, scenario: Scenario, *, bounds: Bounds,
                             resolution: float = DEFAULT_RESOLUTION,
-                            n_refine: int = DEFAULT_N_REFINE, method: str = "fft") -> Array:
-    """:func:`estimate` from the statistic u [L,J,M] (see :func:`dpd_statistic`).  -> [2] m."""
+                            n_refine: int = DEFAULT_N_REFINE, method: str = "fft", trig: str = "xla",
+                            derivatives: str = "autodiff") -> Array:
+    """:func:`estimate` from the statistic u [L,J,M] (see :func:`dpd_statistic`).  -> [2] m.
+
+    ``trig`` and ``derivatives`` as in :func:`refine` (the defaults are the reference)."""
     pts, _ = grid_points(bounds, resolution)
     pts = pts.astype(jnp.real(u).dtype)
-    cost = cost_from_statistic(u, scenario, pts, method=method)
+    cost = cost_from_statistic(u, scenario, pts, method=method, trig=trig)
     p0 = pts[jnp.argmax(cost)]
-    return refine(u, scenario, p0, radius=resolution, n_iter=n_refine, bounds=bounds)
+    return refine(u, scenario, p0, radius=resolution, n_iter=n_refine, bounds=bounds, derivatives=derivatives,
+                  trig=trig)
 
 
 @functools.partial(jax.jit, static_argnames=("n", "bounds", "resolution", "n_refine", "batch_size"))
