@@ -42,7 +42,7 @@ Array = jax.Array
 
 N_AGENT_FEATURES = 7
 # The environment's fast path: polynomial phase factors and the closed-form Newton step
-# (benchmarks/breakdown.py times each against the reference; tests/test_env_fast.py compares).
+# (benchmarks/breakdown.py times each against the reference; tests/test_fast_kernels.py compares).
 FAST_KERNELS = dict(trig="polynomial", tracker_derivatives="closed_form", materialize=True)
 
 
@@ -66,6 +66,8 @@ class EnvConfig:
       tracker_derivatives: the tracker's Newton gradient and Hessian: "autodiff" (the
         reference) or "closed_form" (:func:`dpdjax.estimator.neg_log_cost_derivatives`).
       reset_refine: Newton steps after the reset's grid search.
+      materialize: compute the sampled statistic once, as the output of a loop
+        (:func:`materialized`), so that XLA cannot recompute it inside each consumer.
 
     ``EnvConfig().fast()`` is the same environment with the fast kernels
     (:data:`FAST_KERNELS`): the same model and observations to rounding, not the same bits.
@@ -170,11 +172,13 @@ class Observation:
 
 def materialized(fn):
     """``fn()``'s outputs, computed once and stored: the first trip of a two-trip loop (the
-    second passes the carry through). XLA's CPU fusion would otherwise recompute an expensive producer (here
-    the Threefry hash and erfinv of the normal draws) inside each of its consumers (the
-    features, the bearing and the tracker), about three times the sampling cost; loop outputs
-    cannot be fused into their consumers, and XLA removes ``optimization_barrier`` before
-    fusion on CPU."""
+    second passes the carry through).
+
+    XLA's CPU fusion would otherwise recompute an expensive producer (here the Threefry hash
+    and erfinv of the normal draws) inside each of its consumers (the features, the bearing
+    and the tracker), about three times the sampling cost (seen in a profile of ``env.step``);
+    a loop's outputs cannot be fused into their consumers, while ``optimization_barrier`` did
+    not survive to XLA's fusion passes on CPU here."""
     zeros = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(fn))
     return jax.lax.fori_loop(0, 2, lambda i, carry: jax.lax.cond(i == 0, fn, lambda: carry), zeros)
 
