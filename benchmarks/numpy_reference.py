@@ -63,6 +63,8 @@ class NpWorld(NamedTuple):
     ref_distance: float
     carrier_hz: float
     n_elements: int
+    extent: float = 10_000.0
+    forbidden_radius: float = 1_000.0
 
 
 def from_scenario(sc) -> NpScenario:
@@ -82,7 +84,8 @@ def from_world(world) -> NpWorld:
                    region_db=f(world.region_db), freqs=f(world.freqs),
                    waveform=np.asarray(world.waveform, np.complex128), snr_db=float(world.snr_db),
                    ref_distance=float(world.ref_distance), carrier_hz=float(world.carrier_hz),
-                   n_elements=int(world.n_elements))
+                   n_elements=int(world.n_elements), extent=float(world.extent),
+                   forbidden_radius=float(world.forbidden_radius))
 
 
 # ---------------------------------------------------------------------------------------
@@ -272,3 +275,376 @@ def estimate(z: np.ndarray, sc: NpScenario, *, bounds: Bounds, resolution: float
     opts = dict(xatol=xatol, fatol=1e-12, initial_simplex=simplex, maxiter=2000) if method == "Nelder-Mead" else {}
     res = optimize.minimize(fun, p0, method=method, bounds=list(bounds), options=opts)
     return np.asarray(res.x)
+
+
+# =======================================================================================
+# SAME-ALGORITHM BASELINES
+# =======================================================================================
+# The functions below implement the algorithms dpdjax itself uses (not the textbook ones
+# above), vectorised over a batch in NumPy, float64: the closed-form Fisher information of
+# docs/design.md §4, the FFT delay table + trust-region Newton estimator of §3 and one step of
+# the environment of §6. They are what a careful NumPy user would write from the design; the
+# benchmark rows "*_numpy_same" time dpdjax against them.
+
+MIN_RANGE = 1e-3  # m; docs/design.md §4, "The scalar"
+
+
+def _world_fields(world: NpWorld, stations: np.ndarray):
+    """The world's geometry-dependent fields of stations [..., L, 2] m, as :func:`scenario_from_world`
+    computes them (broadcast over leading axes): (array_angles [..., L], gains [..., L] complex,
+    noise_var [..., L], noise_db [..., L])."""
+    x, y = stations[..., 0], stations[..., 1]
+    at_centre = (x == 0) & (y == 0)  # the axis rule's guard: broadside to +x (dpdjax.physics.broadside_angles)
+    angles = np.arctan2(np.where(at_centre, 0.0, -y), np.where(at_centre, 1.0, -x)) + np.pi / 2
+    lam = SPEED_OF_LIGHT / world.carrier_hz
+    r = np.maximum(np.hypot(x - world.emitter[0], y - world.emitter[1]), lam)
+    kappa = 2 * np.pi / lam
+    gains = 10.0 ** (world.snr_db / 20.0) * world.ref_distance / r * np.exp(-1j * kappa * r)
+    relx = x[..., None] - world.region_centres[:, 0]  # [..., L, R]
+    rely = y[..., None] - world.region_centres[:, 1]
+    c, s = np.cos(world.region_angles), np.sin(world.region_angles)
+    u = relx * c + rely * s
+    v = -relx * s + rely * c
+    q = (u / world.region_scales[:, 0]) ** 2 + (v / world.region_scales[:, 1]) ** 2
+    noise_db = np.sum(world.region_db * np.exp(-0.5 * q), axis=-1)
+    return angles, gains, 10.0 ** (noise_db / 10.0), noise_db
+
+
+def waveform_constants(waveform: np.ndarray, freqs: np.ndarray) -> Tuple[float, float]:
+    """(S, B2): total energy sum_jk |s|^2 and the S_j-weighted rms angular bandwidth^2 (rad^2/s^2)."""
+    s_j = np.sum(np.abs(waveform) ** 2, axis=-1)
+    total = np.sum(s_j)
+    w = 2 * np.pi * (freqs - np.mean(freqs))
+    w_bar = np.sum(s_j * w) / total
+    return total, np.sum(s_j * (w - w_bar) ** 2) / total
+
+
+def error_bounds_from_fields(stations: np.ndarray, array_angles: np.ndarray, gains: np.ndarray,
+                             noise_var: np.ndarray, emitter: np.ndarray, *, waveform: np.ndarray,
+                             freqs: np.ndarray, n_elements: int, carrier_hz: float) -> np.ndarray:
+    """sqrt(trace F^-1) with F the closed-form Fisher information (docs/design.md §4), batched.
+
+        F = sum_l eta_l [kappa^2 D2 sin^2(gamma_l) / r_l^2 e_perp e_perp^T + M B2 / c^2 e e^T],
+        eta_l = 2 |b_l|^2 S / sigma_l^2,
+
+    stations [..., L, 2], array_angles / gains / noise_var [..., L], emitter [2] -> [...] m;
+    +inf where F is singular (det <= 1e-12 tr^2 or tr <= 0), as dpdjax's float64 path.
+    """
+    energy, b2 = waveform_constants(waveform, freqs)
+    dx, dy = emitter[0] - stations[..., 0], emitter[1] - stations[..., 1]
+    r0 = np.hypot(dx, dy)
+    pos = r0 > 0
+    r_div = np.where(pos, r0, 1.0)
+    ex, ey = np.where(pos, dx / r_div, 1.0), np.where(pos, dy / r_div, 0.0)
+    r = np.maximum(r0, MIN_RANGE)
+    sin_g = -np.cos(array_angles) * ey + np.sin(array_angles) * ex  # axis . e_perp, e_perp = (-ey, ex)
+    d = element_offsets(n_elements, carrier_hz)
+    kappa = 2 * np.pi * carrier_hz / SPEED_OF_LIGHT
+    eta = 2 * (gains.real ** 2 + gains.imag ** 2) * energy / noise_var
+    bearing = eta * kappa ** 2 * np.sum(d ** 2) * sin_g ** 2 / r ** 2
+    rng = eta * n_elements * b2 / SPEED_OF_LIGHT ** 2
+    f00 = np.sum(bearing * ey * ey + rng * ex * ex, axis=-1)
+    f11 = np.sum(bearing * ex * ex + rng * ey * ey, axis=-1)
+    f01 = np.sum((rng - bearing) * ex * ey, axis=-1)
+    det = f00 * f11 - f01 * f01
+    tr = f00 + f11
+    ok = (det > 1e-12 * tr ** 2) & (tr > 0)
+    return np.where(ok, np.sqrt(np.where(ok, tr / np.where(ok, det, 1.0), 1.0)), np.inf)
+
+
+def error_bounds_closed_form(world: NpWorld, stations: np.ndarray) -> np.ndarray:
+    """Closed-form error bounds of station geometries [G, L, 2] m in ``world`` (no Python loop).  -> [G] m.
+
+    The world's fields (axes broadside to the centre, free-space gains, the noise field) as
+    :func:`scenario_from_world`, the waveform sums computed here, then
+    :func:`error_bounds_from_fields`: dpdjax's ``error_bound(world.scenario(s))`` per geometry.
+    """
+    stations = np.asarray(stations, np.float64)
+    angles, gains, noise_var, _ = _world_fields(world, stations)
+    return error_bounds_from_fields(stations, angles, gains, noise_var, world.emitter, waveform=world.waveform,
+                                    freqs=world.freqs, n_elements=world.n_elements, carrier_hz=world.carrier_hz)
+
+
+def error_bound_gradients(world: NpWorld, stations: np.ndarray, step: float = 0.01) -> np.ndarray:
+    """Central-difference gradients of :func:`error_bounds_closed_form` w.r.t. the stations.  [G, L, 2] m/m.
+
+    All 4L perturbed geometries of all G geometries go through one vectorised call.
+    """
+    stations = np.asarray(stations, np.float64)
+    G, L, _ = stations.shape
+    eye = np.eye(2 * L).reshape(2 * L, L, 2) * step  # one coordinate perturbed per row
+    pert = np.concatenate([stations[:, None] + eye, stations[:, None] - eye], axis=1)  # [G, 4L, L, 2]
+    b = error_bounds_closed_form(world, pert.reshape(G * 4 * L, L, 2)).reshape(G, 2, 2 * L)
+    return ((b[:, 0] - b[:, 1]) / (2 * step)).reshape(G, L, 2)
+
+
+# ---------------------------------------------------------------------------------------
+# DPD: FFT DELAY TABLE + TRUST-REGION NEWTON (docs/design.md §3), batched over realisations
+# ---------------------------------------------------------------------------------------
+def _weighted(u: np.ndarray, waveform: np.ndarray, noise_var: np.ndarray) -> np.ndarray:
+    """y_l(j) = S_j u_l(j) / sigma_l: u [..., L, J, M], noise_var [..., L] -> [..., L, J, M]."""
+    s_j = np.sum(np.abs(waveform) ** 2, axis=-1)
+    return u * s_j[:, None] / np.sqrt(noise_var)[..., None, None]
+
+
+def _direct_cost(y: np.ndarray, stations: np.ndarray, axis: np.ndarray, p: np.ndarray, *, freqs, n_elements,
+                 carrier_hz) -> np.ndarray:
+    """Eq. 14 by the exact sum at one point per batch item: y [B, L, J, M], stations / axis [B, L, 2]
+    (or [L, 2]), p [B, 2] -> [B] (a point on a station: r = 0, cos = 0, as dpdjax)."""
+    diff = p[:, None, :] - stations
+    sq = np.sum(diff * diff, -1)
+    pos = sq > 0
+    r = np.where(pos, np.sqrt(np.where(pos, sq, 1.0)), 0.0)
+    cos_t = np.where(pos, np.sum(diff * axis, -1) / np.where(pos, r, 1.0), 0.0)
+    kappa = 2 * np.pi * carrier_hz / SPEED_OF_LIGHT
+    steer_conj = np.exp(-1j * kappa * cos_t[..., None] * element_offsets(n_elements, carrier_hz))  # [B, L, M]
+    phase = np.exp(1j * 2 * np.pi * (r / SPEED_OF_LIGHT)[..., None] * freqs)  # [B, L, J]
+    beam = np.sum(phase * np.sum(steer_conj[:, :, None, :] * y, -1), -1)  # [B, L]
+    return np.sum(beam.real ** 2 + beam.imag ** 2, -1)
+
+
+def _neg_log_derivatives(y: np.ndarray, stations: np.ndarray, axis: np.ndarray, p: np.ndarray, *, freqs,
+                         n_elements, carrier_hz):
+    """Gradient [B, 2] and Hessian [B, 2, 2] of -log C(p) in closed form (docs/design.md §3,
+    ``dpdjax.estimator.neg_log_cost_derivatives``): per station the beam b = sum_jm exp(i phi) y with
+    phi_jm = k_j r - q_m c, grad b = i (S_k grad r - S_q grad c),
+    hess b = i (S_k hess r - S_q hess c) - (S_kk rr' - S_kq (rc' + cr') + S_qq cc')."""
+    stations = np.broadcast_to(stations, y.shape[:-3] + (y.shape[-3], 2))
+    axis = np.broadcast_to(axis, stations.shape)
+    diff = p[:, None, :] - stations  # [B, L, 2]
+    r = np.sqrt(np.sum(diff * diff, -1))
+    on = r == 0
+    r = np.where(on, 1.0, r)
+    e = np.where(on[..., None], np.array([1.0, 0.0]), diff / r[..., None])
+    c = np.sum(axis * e, -1)  # [B, L]
+    q = 2 * np.pi * carrier_hz / SPEED_OF_LIGHT * element_offsets(n_elements, carrier_hz)  # [M]
+    k = 2 * np.pi / SPEED_OF_LIGHT * freqs  # [J]
+    sy = np.exp(-1j * c[..., None] * q)[:, :, None, :] * y  # [B, L, J, M]
+    t0, tq, tqq = np.sum(sy, -1), sy @ q, sy @ (q * q)  # [B, L, J]
+    ph = np.exp(1j * r[..., None] * k)  # [B, L, J]
+    pk = ph * k
+    s0, sk, skk = np.sum(ph * t0, -1), np.sum(pk * t0, -1), np.sum(pk * k * t0, -1)
+    sq_, skq, sqq = np.sum(ph * tq, -1), np.sum(pk * tq, -1), np.sum(ph * tqq, -1)
+    eye = np.eye(2)
+    outer = lambda a, b: a[..., :, None] * b[..., None, :]
+    ee = outer(e, e)
+    ae = outer(axis, e)
+    rr = r[..., None, None]
+    gr, hr = e, (eye - ee) / rr
+    gc = (axis - c[..., None] * e) / r[..., None]
+    hc = (3 * c[..., None, None] * ee - ae - np.swapaxes(ae, -1, -2) - c[..., None, None] * eye) / rr ** 2
+    gb = 1j * (sk[..., None] * gr - sq_[..., None] * gc)  # [B, L, 2]
+    hb = (1j * (sk[..., None, None] * hr - sq_[..., None, None] * hc)
+          - (skk[..., None, None] * outer(gr, gr) - skq[..., None, None] * (outer(gr, gc) + outer(gc, gr))
+             + sqq[..., None, None] * outer(gc, gc)))
+    cost = np.sum(s0.real ** 2 + s0.imag ** 2, -1)  # [B]
+    grad_c = 2 * np.sum(np.real(np.conj(s0)[..., None] * gb), 1)
+    hess_c = 2 * np.sum(np.real(np.conj(gb)[..., :, None] * gb[..., None, :] + np.conj(s0)[..., None, None] * hb), 1)
+    cost_t = cost + np.finfo(np.float64).tiny
+    g = -grad_c / cost_t[:, None]
+    h = -hess_c / cost_t[:, None, None] + outer(grad_c, grad_c) / (cost_t * cost_t)[:, None, None]
+    return g, h
+
+
+def refine_newton(y: np.ndarray, stations: np.ndarray, axis: np.ndarray, p0: np.ndarray, *, radius: float,
+                  n_iter: int, bounds: Bounds | None, freqs, n_elements, carrier_hz) -> np.ndarray:
+    """Trust-region Newton on -log C from p0 [B, 2], batched (docs/design.md §3, dpdjax's ``refine``).
+
+    Newton step where the 2x2 Hessian is positive definite, else a gradient step of the trust
+    length; clipped to the radius and ``bounds``; kept only if -log C does not increase (radius
+    doubled, capped at 4x), else the radius divided by 4. y [B, L, J, M]; stations / axis
+    [B, L, 2] or [L, 2].
+    """
+    kw = dict(freqs=freqs, n_elements=n_elements, carrier_hz=carrier_hz)
+    tiny = np.finfo(np.float64).tiny
+    neg_log = lambda p: -np.log(_direct_cost(y, stations, axis, p, **kw) + tiny)
+    p = np.array(p0, np.float64)
+    fp = neg_log(p)
+    rad = np.full(p.shape[0], float(radius))
+    for _ in range(n_iter):
+        g, h = _neg_log_derivatives(y, stations, axis, p, **kw)
+        det = h[:, 0, 0] * h[:, 1, 1] - h[:, 0, 1] * h[:, 1, 0]
+        pd = (h[:, 0, 0] > 0) & (det > 0)
+        det_safe = np.where(pd, det, 1.0)
+        newton = -np.stack([h[:, 1, 1] * g[:, 0] - h[:, 0, 1] * g[:, 1],
+                            h[:, 0, 0] * g[:, 1] - h[:, 1, 0] * g[:, 0]], -1) / det_safe[:, None]
+        gnorm = np.sqrt(np.sum(g * g, -1)) + tiny
+        step = np.where(pd[:, None], newton, -g / gnorm[:, None] * rad[:, None])
+        snorm = np.sqrt(np.sum(step * step, -1)) + tiny
+        p_new = p + step * np.minimum(1.0, rad / snorm)[:, None]
+        if bounds is not None:
+            p_new = np.clip(p_new, [bounds[0][0], bounds[1][0]], [bounds[0][1], bounds[1][1]])
+        f_new = neg_log(p_new)
+        accept = f_new <= fp
+        p = np.where(accept[:, None], p_new, p)
+        fp = np.where(accept, f_new, fp)
+        rad = np.where(accept, np.minimum(2 * rad, 4 * radius), rad / 4)
+    return p
+
+
+def fft_grid_cost(y: np.ndarray, sc: NpScenario, points: np.ndarray, oversample: int = 16) -> np.ndarray:
+    """Eq. 14 at points [G, 2] from the FFT delay table with linear interpolation (docs/design.md §3):
+    one zero-padded ifft per (station, element), N = oversample J samples over one delay period.
+    y [R, L, J, M] -> [R, G]."""
+    J = y.shape[-2]
+    n = oversample * J
+    table = n * np.fft.ifft(y, n=n, axis=-2)  # [R, L, N, M]
+    df = sc.freqs[1] - sc.freqs[0] if J > 1 else 1.0
+    diff = points[:, None, :] - sc.stations[None]  # [G, L, 2]
+    sq = np.sum(diff * diff, -1)
+    pos = sq > 0
+    r = np.where(pos, np.sqrt(np.where(pos, sq, 1.0)), 0.0)
+    axis = np.stack([np.cos(sc.array_angles), np.sin(sc.array_angles)], -1)
+    cos_t = np.where(pos, np.sum(diff * axis, -1) / np.where(pos, r, 1.0), 0.0)
+    kappa = 2 * np.pi * sc.carrier_hz / SPEED_OF_LIGHT
+    steer_conj = np.exp(-1j * kappa * cos_t[..., None] * element_offsets(sc.n_elements, sc.carrier_hz))  # [G, L, M]
+    x = np.mod(r / SPEED_OF_LIGHT * df * n, n)
+    i0 = np.floor(x).astype(np.int64)
+    frac = (x - i0)[..., None]
+    i1 = np.mod(i0 + 1, n)
+    i0 = np.mod(i0, n)
+    lidx = np.arange(sc.stations.shape[0])[None, :]
+    h = (1 - frac) * table[:, lidx, i0] + frac * table[:, lidx, i1]  # [R, G, L, M]
+    beam = np.sum(steer_conj * h, -1)
+    return np.sum(beam.real ** 2 + beam.imag ** 2, -1)
+
+
+def estimate_fft_newton(z: np.ndarray, sc: NpScenario, *, bounds: Bounds, resolution: float = 100.0,
+                        n_refine: int = 10, oversample: int = 16, chunk: int = 8) -> np.ndarray:
+    """dpdjax's ``estimate`` in NumPy: eq. 12, the FFT-table eq. 14 over the same grid, the best point,
+    then ``n_refine`` trust-region Newton steps (exact sum, closed-form derivatives).
+
+    z [R, L, J, K, M] (or one realisation [L, J, K, M]) -> [R, 2] (or [2]) m. The grid search runs
+    ``chunk`` realisations at a time (its [chunk, G, L, M] intermediates), the Newton steps all at once.
+    """
+    single = z.ndim == 4
+    z = z[None] if single else z
+    u = np.einsum("jk,rljkm->rljm", np.conj(sc.waveform), z) / np.sum(np.abs(sc.waveform) ** 2, 1)[:, None]
+    y = _weighted(u, sc.waveform, sc.noise_var)
+    pts = grid_points(bounds, resolution)
+    p0 = np.concatenate([pts[np.argmax(fft_grid_cost(y[i:i + chunk], sc, pts, oversample), axis=1)]
+                         for i in range(0, y.shape[0], chunk)])
+    axis = np.stack([np.cos(sc.array_angles), np.sin(sc.array_angles)], -1)
+    p = refine_newton(y, sc.stations, axis, p0, radius=resolution, n_iter=n_refine, bounds=bounds, freqs=sc.freqs,
+                      n_elements=sc.n_elements, carrier_hz=sc.carrier_hz)
+    return p[0] if single else p
+
+
+# ---------------------------------------------------------------------------------------
+# ONE ENVIRONMENT STEP (docs/design.md §6), batched over episodes
+# ---------------------------------------------------------------------------------------
+class NpEnvState(NamedTuple):
+    """E episodes' states (``dpdjax.env.EnvState`` with a leading episode axis): stations [E, L, 2] m,
+    estimate [E, 2] m, t [E] int, bound [E] m."""
+
+    stations: np.ndarray
+    estimate: np.ndarray
+    t: np.ndarray
+    bound: np.ndarray
+
+
+def action_displacements(n_directions: int = 8, distances=(100.0, 300.0, 800.0)) -> np.ndarray:
+    """Row 0 stays; row 1 + i + D k moves distances[k] along 2 pi i / D.  [A, 2] m."""
+    ang = 2 * np.pi * np.arange(n_directions) / n_directions
+    unit = np.stack([np.cos(ang), np.sin(ang)], -1)
+    moves = (np.asarray(distances, np.float64)[:, None, None] * unit[None]).reshape(-1, 2)
+    return np.concatenate([np.zeros((1, 2)), moves], 0)
+
+
+def project(world: NpWorld, points: np.ndarray) -> np.ndarray:
+    """Clip to the map, push out of the forbidden disc radially (along +x at the emitter), clip again."""
+    half = world.extent / 2
+    p = np.clip(points, -half, half)
+    diff = p - world.emitter
+    r = np.sqrt(np.sum(diff * diff, -1))
+    e = np.where((r > 0)[..., None], diff / np.where(r > 0, r, 1.0)[..., None], np.array([1.0, 0.0]))
+    pushed = world.emitter + (world.forbidden_radius * (1 + 1e-6)) * e
+    p = np.where((r < world.forbidden_radius)[..., None], pushed, p)
+    return np.clip(p, -half, half)
+
+
+def sample_statistic_batched(rng: np.random.Generator, world: NpWorld, stations: np.ndarray, array_angles: np.ndarray,
+                             gains: np.ndarray, noise_var: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """The statistic and noise estimate from their exact distributions (docs/design.md §2, ``sample_statistic``):
+
+        u_l(j) ~ CN(b_l gamma_l(j), sigma_l^2 / S_j I_M),  sigma_hat_l^2 = sigma_l^2 Gamma((K-1) J M, 1) / ((K-1) J M).
+
+    stations [E, L, 2], the fields [E, L] -> (u [E, L, J, M], sigma_hat^2 [E, L]).
+    """
+    J, K = world.waveform.shape
+    M = world.n_elements
+    diff = world.emitter - stations
+    r = np.sqrt(np.sum(diff * diff, -1))
+    e = np.where((r > 0)[..., None], diff / np.where(r > 0, r, 1.0)[..., None], np.array([1.0, 0.0]))
+    cos_t = np.cos(array_angles) * e[..., 0] + np.sin(array_angles) * e[..., 1]
+    kappa = 2 * np.pi * world.carrier_hz / SPEED_OF_LIGHT
+    steer = np.exp(1j * kappa * cos_t[..., None] * element_offsets(M, world.carrier_hz))  # [E, L, M]
+    delay = np.exp(-1j * 2 * np.pi * world.freqs * (r / SPEED_OF_LIGHT)[..., None])  # [E, L, J]
+    mean = gains[..., None, None] * delay[..., :, None] * steer[..., None, :]
+    s_j = np.sum(np.abs(world.waveform) ** 2, -1)
+    scale = np.sqrt(noise_var[..., None, None] / (2 * s_j[:, None]))
+    noise = scale * (rng.standard_normal(mean.shape) + 1j * rng.standard_normal(mean.shape))
+    dof = max(K - 1, 1) * J * M
+    return mean + noise, noise_var * rng.standard_gamma(float(dof), noise_var.shape) / dof
+
+
+def agent_features(u: np.ndarray, stations: np.ndarray, array_angles: np.ndarray, noise_hat: np.ndarray, t,
+                   world: NpWorld, *, t_max: int) -> np.ndarray:
+    """Per-station features (``dpdjax.env.agent_features``): x/h, y/h, t/t_max, SNR estimate dB/20,
+    direction-cosine estimate, cos and sin of the axis.  u [E, L, J, M] -> [E, L, 7]."""
+    h = world.extent / 2
+    s_j = np.sum(np.abs(world.waveform) ** 2, -1)
+    K = world.waveform.shape[1]
+    sig_power = np.mean(np.abs(u) ** 2 - noise_hat[..., None, None] / s_j[:, None], axis=(-2, -1))
+    snr = sig_power * np.mean(s_j) / K / noise_hat
+    snr_db = 10 * np.log10(np.maximum(snr, 1e-3))
+    M = world.n_elements
+    if M < 2:
+        cos_hat = np.zeros(u.shape[:-2])
+    else:
+        corr = np.sum(u[..., 1:] * np.conj(u[..., :-1]), axis=(-2, -1))
+        d = element_offsets(2, world.carrier_hz)
+        cos_hat = np.clip(np.angle(corr) / (2 * np.pi * world.carrier_hz / SPEED_OF_LIGHT * (d[1] - d[0])), -1, 1)
+    E, L = u.shape[:2]
+    tt = np.broadcast_to(np.asarray(t, np.float64).reshape(-1, 1) / t_max, (E, L))
+    return np.concatenate([stations / h, tt[..., None], (snr_db / 20)[..., None], cos_hat[..., None],
+                           np.cos(array_angles)[..., None], np.sin(array_angles)[..., None]], -1)
+
+
+def env_step_batched(world: NpWorld, state: NpEnvState, actions: np.ndarray, rng: np.random.Generator | None = None,
+                     *, moves: np.ndarray, t_max: int, bound_cap: float = 1e4, track_radius: float = 200.0,
+                     n_track: int = 1, statistic: Tuple[np.ndarray, np.ndarray] | None = None):
+    """One step of E episodes of dpdjax's environment (default configuration), vectorised over episodes.
+
+    Move + project, the true scenario (axes, gains, noise field), the statistic u and the noise
+    estimates from their exact distribution (:func:`sample_statistic_batched`; or ``statistic``
+    = (u, noise_hat) given), the features, one warm-started trust-region Newton step of the
+    tracker on the stations' knowledge (their own noise estimates), the closed-form bound of the
+    true geometry and the reward -log10(min(B, cap)).
+
+    Returns (agents [E, L, 7], central [E, 7L + 2], new state, reward [E], done [E], info), like
+    ``jax.vmap(LocationEnv.step)``.
+    """
+    stations = project(world, state.stations + moves[actions])
+    angles, gains, noise_var, noise_db = _world_fields(world, stations)
+    if statistic is None:
+        u, noise_hat = sample_statistic_batched(rng, world, stations, angles, gains, noise_var)
+    else:
+        u, noise_hat = (np.asarray(x) for x in statistic)
+        u = u.astype(np.complex128)
+        noise_hat = noise_hat.astype(np.float64)
+    h = world.extent / 2
+    y = _weighted(u, world.waveform, noise_hat)
+    axis = np.stack([np.cos(angles), np.sin(angles)], -1)
+    new = refine_newton(y, stations, axis, state.estimate, radius=track_radius, n_iter=n_track,
+                        bounds=((-h, h), (-h, h)), freqs=world.freqs, n_elements=world.n_elements,
+                        carrier_hz=world.carrier_hz)
+    estimate = np.where(np.all(np.isfinite(new), -1, keepdims=True), new, state.estimate)
+    t = state.t + 1
+    bound = error_bounds_from_fields(stations, angles, gains, noise_var, world.emitter, waveform=world.waveform,
+                                     freqs=world.freqs, n_elements=world.n_elements, carrier_hz=world.carrier_hz)
+    feats = agent_features(u, stations, angles, noise_hat, t, world, t_max=t_max)
+    central = np.concatenate([feats.reshape(feats.shape[0], -1), estimate / h], -1)
+    reward = -np.log10(np.minimum(bound, bound_cap))
+    info = dict(bound=bound, estimate_error=np.linalg.norm(estimate - world.emitter, axis=-1), in_low_snr=noise_db > 3.0)
+    return feats, central, NpEnvState(stations, estimate, t, bound), reward, t >= t_max, info

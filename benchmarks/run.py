@@ -4,18 +4,26 @@
 
 Groups (each row times dpdjax and its baseline in the same process):
 
+Two kinds of NumPy baseline (the row field ``baseline_kind``, :data:`BASELINE_KINDS`): "textbook",
+the straightforward algorithm, and "same algorithm", the algorithm dpdjax runs, written in NumPy
+and vectorised over the batch (rows ``*_numpy_same``); "unvectorised" rows compare with dpdjax
+itself one episode at a time.
+
 * crlb  — the error bound sqrt(trace CRLB) of random feasible geometries: jitted, vmapped
   ``dpdjax.crlb.error_bound`` (closed form) and, for reference, the jitted eq. 15 path, against
-  a NumPy eq. 15 loop with the explicit projector (``benchmarks.numpy_reference``); and
-  ``jax.grad`` of the bound w.r.t. the stations against NumPy central differences (4L eq. 15
-  evaluations per gradient).
+  a NumPy eq. 15 loop with the explicit projector (``benchmarks.numpy_reference``) and against
+  the same closed form in NumPy, vectorised over the geometries; ``jax.grad`` of the bound
+  w.r.t. the stations against NumPy central differences (4L eq. 15 evaluations per gradient)
+  and against central differences of the vectorised NumPy closed form.
 * dpd   — ``dpdjax.estimator.estimate`` over the whole map, vmapped over noise realisations,
-  against a NumPy brute-force grid (direct eq. 14 sum) plus scipy Nelder-Mead, at equal
-  accuracy (both RMSEs reported); eq. 14 cost evaluations per second and their FLOP rate as a
-  fraction of a measured f32 matmul.
+  against a NumPy brute-force grid (direct eq. 14 sum) plus scipy Nelder-Mead and against the
+  same FFT delay table + trust-region Newton estimator in NumPy, at equal accuracy (RMSEs
+  reported); eq. 14 cost evaluations per second and their FLOP rate as a fraction of a
+  measured f32 matmul.
 * env   — random-policy env-steps/s of the vmapped environment (``dpdjax.env.random_rollout``,
   as in ``benchmarks.env_throughput``) against the same environment
-  stepped one episode at a time from a Python loop (a jitted single-episode step).
+  stepped one episode at a time from a Python loop (a jitted single-episode step); one vmapped
+  ``env.step`` against the same step in NumPy, vectorised over the episodes.
 * train — env-steps/s of the paper preset's update (rollout + VDN/IB update) against the same
   update with one episode per update (no vectorisation); compile time; scaling tables.
 
@@ -53,9 +61,9 @@ from benchmarks.env_throughput import rollout_program
 from dpdjax.cliutil import OneLineParser, ranged, run_command
 from dpdjax.config import PRESETS, HParams, TrainConfig
 from dpdjax.crlb import crlb, error_bound
-from dpdjax.env import EnvConfig, LocationEnv
-from dpdjax.estimator import DEFAULT_RESOLUTION, dpd_cost, estimate, grid_points
-from dpdjax.physics import World, synthesize
+from dpdjax.env import EnvConfig, EnvState, LocationEnv
+from dpdjax.estimator import DEFAULT_N_REFINE, DEFAULT_RESOLUTION, dpd_cost, estimate, grid_points
+from dpdjax.physics import World, sample_statistic, synthesize
 from dpdjax.runio import atomic_write_json
 from dpdjax.timing import best_of
 from dpdjax.train import init_runner, make_chunk, make_components
@@ -77,11 +85,15 @@ class Sizes:
     grad_numpy: int = 16
     dpd_realisations: int = 256
     dpd_numpy: int = 8
+    dpd_numpy_same: int = 32  # realisations through the NumPy FFT + Newton estimator (vectorised)
+    dpd_map_batch: int = 8  # also time estimate under lax.map with this batch size (0: skip; --quick)
     dpd_cost_realisations: int = 8
     env_n_envs: tuple = (1024, 4096)
     env_steps: int = 100
     env_repeats: int = 2
     env_loop_steps: int = 300  # steps of the one-episode-at-a-time baseline
+    env_step_n_envs: int = 1024  # episodes of the single-step row against the batched NumPy step
+    env_step_fast: bool = True  # also time the step with EnvConfig().fast() (not in --quick)
     train_preset: str = "paper"
     train_baseline_updates: int = 10  # updates per chunk at n_envs = 1
     scaling_t_max: int = 25
@@ -94,8 +106,9 @@ class Sizes:
 
 
 FULL = Sizes()
-QUICK = Sizes(crlb_geometries=256, crlb_numpy=4, crlb_eq15_jax=16, grad_numpy=2, dpd_realisations=8, dpd_numpy=2,
+QUICK = Sizes(crlb_geometries=256, crlb_numpy=4, crlb_eq15_jax=16, grad_numpy=2, dpd_realisations=8, dpd_numpy=2, dpd_numpy_same=4, dpd_map_batch=0,
               dpd_cost_realisations=2, env_n_envs=(64,), env_steps=10, env_repeats=1, env_loop_steps=20,
+              env_step_n_envs=64, env_step_fast=False,
               train_preset="test", train_baseline_updates=2, scaling_envs=(), scaling_stations=(), matmul_n=1024,
               repeats=2, concurrent_compile=True)
 
@@ -107,9 +120,10 @@ DPD_RANGE = 3000.0
 def expected_rows(sizes: Sizes, groups=GROUPS) -> List[str]:
     """Names of the rows a run with ``sizes`` writes, in order."""
     names = {
-        "crlb": ["crlb_error_bound", "crlb_eq15_jax", "crlb_gradient"],
-        "dpd": ["dpd_estimate", "dpd_cost"],
-        "env": [f"env_steps_{n}" for n in sizes.env_n_envs],
+        "crlb": ["crlb_error_bound", "crlb_error_bound_numpy_same", "crlb_eq15_jax", "crlb_gradient",
+                 "crlb_gradient_numpy_same"],
+        "dpd": ["dpd_estimate", "dpd_estimate_numpy_same", "dpd_cost"],
+        "env": [f"env_steps_{n}" for n in sizes.env_n_envs] + ["env_steps_numpy_same"],
         "train": ["train_paper", "train_compile"],
     }
     return [n for g in groups for n in names[g]]
@@ -127,10 +141,22 @@ def jax_time(fn, *args, repeats: int) -> tuple:
     return first, best_of(fn, *args, repeats=repeats)[0], out
 
 
+# What a row's baseline is (the row field ``baseline_kind``):
+BASELINE_KINDS = {
+    "same algorithm": "the algorithm dpdjax runs, written in NumPy (float64), vectorised over the batch",
+    "textbook": "the straightforward algorithm from the design (eq. 15 with the explicit projector, "
+                "central differences of it, brute-force direct eq. 14 grid + Nelder-Mead), NumPy float64",
+    "unvectorised": "dpdjax's own jitted program, one episode at a time (no batch axis)",
+}
+
+
 def row(name: str, *, group: str, what: str, dpdjax: float, baseline, units: str, baseline_what: str = "",
-        target: str = "", target_kind: str | None = None, target_value: float | None = None,
-        extra: Dict | None = None) -> Dict:
-    """One result row. target_kind: "ratio" (dpdjax / baseline >= value), "absolute" (dpdjax >= value), None."""
+        baseline_kind: str | None = None, target: str = "", target_kind: str | None = None,
+        target_value: float | None = None, extra: Dict | None = None) -> Dict:
+    """One result row. target_kind: "ratio" (dpdjax / baseline >= value), "absolute" (dpdjax >= value), None.
+    baseline_kind: a key of :data:`BASELINE_KINDS`, or None for a row without a baseline."""
+    if baseline_kind is not None and baseline_kind not in BASELINE_KINDS:
+        raise ValueError(f"baseline_kind: must be one of {tuple(BASELINE_KINDS)}, got {baseline_kind!r}")
     ratio = dpdjax / baseline if baseline else None
     if target_kind == "ratio":
         met = ratio is not None and ratio >= target_value
@@ -140,6 +166,7 @@ def row(name: str, *, group: str, what: str, dpdjax: float, baseline, units: str
         met = None
     return dict(name=name, group=group, what=what, dpdjax=float(dpdjax),
                 baseline=None if baseline is None else float(baseline), baseline_what=baseline_what,
+                baseline_kind=baseline_kind,
                 ratio=None if ratio is None else float(ratio), units=units, target=target,
                 target_kind=target_kind, target_value=target_value, met=met, extra=extra or {})
 
@@ -182,9 +209,23 @@ def bench_crlb(sizes: Sizes) -> Dict:
     rows = [row("crlb_error_bound", group="crlb", what="dpdjax.crlb.error_bound (closed form), jit+vmap, f32",
                 dpdjax=sizes.crlb_geometries / t_jax, baseline=1.0 / t_np, units="geometries/s",
                 baseline_what=f"NumPy eq. 15 loop, explicit P_perp, f64 ({n_np} geometries)",
-                target=">= 1000x", target_kind="ratio", target_value=1000.0,
+                baseline_kind="textbook", target=">= 1000x", target_kind="ratio", target_value=1000.0,
                 extra=dict(geometries=sizes.crlb_geometries, compile_s=compile_s, seconds=t_jax,
                            numpy_s_per_geometry=t_np, max_rel_diff_vs_numpy=err))]
+
+    log(f"crlb: the same closed form in NumPy, vectorised over the {sizes.crlb_geometries} geometries")
+    t_same, cpu_same = best_of(ref.error_bounds_closed_form, nworld, st_np, repeats=max(5, sizes.repeats))
+    b_same = ref.error_bounds_closed_form(nworld, st_np)
+    err_same = float(np.max(np.abs(np.asarray(b_jax) - b_same) / b_same))
+    rows.append(row("crlb_error_bound_numpy_same", group="crlb",
+                    what="dpdjax.crlb.error_bound (closed form), jit+vmap, f32 (the crlb_error_bound figure)",
+                    dpdjax=sizes.crlb_geometries / t_jax, baseline=sizes.crlb_geometries / t_same,
+                    units="geometries/s",
+                    baseline_what=f"NumPy closed form (world fields + waveform sums + O(L) Fisher), one vectorised "
+                                  f"call over the {sizes.crlb_geometries} geometries, f64",
+                    baseline_kind="same algorithm", target=">= 5x", target_kind="ratio", target_value=5.0,
+                    extra=dict(geometries=sizes.crlb_geometries, seconds=t_jax, numpy_seconds=t_same,
+                               numpy_cpu_seconds=cpu_same, max_rel_diff_vs_numpy=err_same)))
 
     n_eq = sizes.crlb_eq15_jax
     log(f"crlb: eq. 15 in JAX, {n_eq} geometries")
@@ -199,7 +240,8 @@ def bench_crlb(sizes: Sizes) -> Dict:
     rows.append(row("crlb_eq15_jax", group="crlb",
                     what="dpdjax.crlb.crlb (eq. 15, explicit projector), jit+lax.map, f32",
                     dpdjax=n_eq / t_eq, baseline=1.0 / t_np, units="geometries/s",
-                    baseline_what="NumPy eq. 15 loop (same as above)", target="(reference path, no target)",
+                    baseline_what="NumPy eq. 15 loop (same as above)", baseline_kind="same algorithm",
+                    target="(reference path, no target)",
                     extra=dict(geometries=n_eq, compile_s=compile_eq, seconds=t_eq, max_rel_diff_vs_numpy=err_eq)))
 
     log(f"crlb: gradient w.r.t. stations, {sizes.crlb_geometries} geometries")
@@ -216,9 +258,24 @@ def bench_crlb(sizes: Sizes) -> Dict:
     rows.append(row("crlb_gradient", group="crlb", what="jax.grad of error_bound w.r.t. stations, jit+vmap, f32",
                     dpdjax=sizes.crlb_geometries / t_g, baseline=1.0 / t_gnp, units="gradients/s",
                     baseline_what=f"NumPy central differences, {4 * CRLB_L} eq. 15 calls each, f64 ({n_g} geometries)",
-                    target="(report ratio)",
+                    baseline_kind="textbook", target="(report ratio)",
                     extra=dict(compile_s=compile_g, seconds=t_g, numpy_s_per_gradient=t_gnp,
                                max_rel_diff_vs_numpy=g_err)))
+
+    log(f"crlb: gradients by central differences of the NumPy closed form, {sizes.crlb_geometries} geometries")
+    t_gs, cpu_gs = best_of(ref.error_bound_gradients, nworld, st_np, repeats=max(3, sizes.repeats))
+    g_same = ref.error_bound_gradients(nworld, st_np)
+    n_all = sizes.crlb_geometries
+    gs_err = float(np.max(np.linalg.norm((np.asarray(g_jax) - g_same).reshape(n_all, -1), axis=1)
+                          / np.linalg.norm(g_same.reshape(n_all, -1), axis=1)))
+    rows.append(row("crlb_gradient_numpy_same", group="crlb",
+                    what="jax.grad of error_bound w.r.t. stations, jit+vmap, f32 (the crlb_gradient figure)",
+                    dpdjax=n_all / t_g, baseline=n_all / t_gs, units="gradients/s",
+                    baseline_what=f"NumPy central differences (1 cm) of the closed form: all {4 * CRLB_L} perturbed "
+                                  f"geometries of all {n_all} in one vectorised call, f64",
+                    baseline_kind="same algorithm", target="(report ratio)",
+                    extra=dict(geometries=n_all, seconds=t_g, numpy_seconds=t_gs, numpy_cpu_seconds=cpu_gs,
+                               bounds_per_gradient=4 * CRLB_L, max_rel_diff_vs_numpy=gs_err)))
     return dict(rows=rows)
 
 
@@ -293,7 +350,39 @@ def bench_dpd(sizes: Sizes) -> Dict:
                 what="dpdjax.estimator.estimate (FFT grid + Newton), whole map, jit+vmap, f32",
                 dpdjax=n / t_jax, baseline=1.0 / t_np, units="estimates/s",
                 baseline_what=f"NumPy grid (direct eq. 14) + scipy Nelder-Mead, f64 ({n_np} realisations)",
-                target=">= 50x at equal accuracy", target_kind="ratio", target_value=50.0, extra=extra)]
+                baseline_kind="textbook", target=">= 50x at equal accuracy", target_kind="ratio", target_value=50.0,
+                extra=extra)]
+
+    n_same = sizes.dpd_numpy_same
+    log(f"dpd: the same estimator in NumPy (FFT table + Newton), {n_same} realisations vectorised")
+    t_same, cpu_same = best_of(lambda: ref.estimate_fft_newton(z_np[:n_same], nsc, bounds=bounds,
+                                                               resolution=DEFAULT_RESOLUTION),
+                               repeats=max(1, sizes.repeats - 1))
+    p_same = ref.estimate_fft_newton(z_np[:n_same], nsc, bounds=bounds, resolution=DEFAULT_RESOLUTION)
+    mapped = {}
+    if sizes.dpd_map_batch:  # the same estimates, vmapped over batches of dpd_map_batch realisations
+        bs = sizes.dpd_map_batch
+        log(f"dpd: estimate under lax.map, batches of {bs} realisations")
+        map_fn = jax.jit(lambda zz, s: jax.lax.map(lambda x: estimate(x, s, bounds=bounds), zz, batch_size=bs))
+        _, t_map, p_map = jax_time(map_fn, z, sc, repeats=sizes.repeats)
+        mapped = dict(dpdjax_lax_map_batch=bs, dpdjax_lax_map_estimates_per_s=n / t_map,
+                      dpdjax_lax_map_ratio=(n / t_map) / (n_same / t_same),
+                      dpdjax_lax_map_max_diff_from_vmap_m=float(np.max(np.linalg.norm(
+                          np.asarray(p_map, np.float64) - p_jax, axis=-1))))
+    rows.append(row("dpd_estimate_numpy_same", group="dpd",
+                    what="dpdjax.estimator.estimate (FFT grid + Newton), whole map, jit+vmap, f32 "
+                         "(the dpd_estimate figure)",
+                    dpdjax=n / t_jax, baseline=n_same / t_same, units="estimates/s",
+                    baseline_what=f"NumPy FFT delay table (oversample 16, linear interpolation) over the same grid + "
+                                  f"{DEFAULT_N_REFINE} trust-region Newton steps (closed-form derivatives), "
+                                  f"{n_same} realisations vectorised, f64",
+                    baseline_kind="same algorithm", target=">= 5x at equal accuracy", target_kind="ratio",
+                    target_value=5.0,
+                    extra=dict(realisations=n, numpy_realisations=n_same, seconds=t_jax, numpy_seconds=t_same,
+                               numpy_cpu_seconds=cpu_same, rmse_dpdjax_same_subset_m=rmse(p_jax[:n_same]),
+                               rmse_numpy_m=rmse(p_same), error_bound_m=bound,
+                               max_estimate_diff_same_subset_m=float(
+                                   np.max(np.linalg.norm(p_jax[:n_same] - p_same, axis=-1))), **mapped)))
 
     log("dpd: eq. 14 cost evaluations, and the machine's f32 matmul rate")
     peak = matmul_flops(sizes.matmul_n)
@@ -308,7 +397,8 @@ def bench_dpd(sizes: Sizes) -> Dict:
     flop = flops_per_cost_eval(J, M)
     rows.append(row("dpd_cost", group="dpd", what="dpdjax.estimator.dpd_cost (direct eq. 14), jit+vmap, f32",
                     dpdjax=evals_jax, baseline=G * L / t_cost_np, units="(point x station) evals/s",
-                    baseline_what="NumPy direct eq. 14 sum, f64", target="(report FLOP fraction)",
+                    baseline_what="NumPy direct eq. 14 sum, f64", baseline_kind="same algorithm",
+                    target="(report FLOP fraction)",
                     extra=dict(flops_per_eval=flop, flop_model="8JM + 11J + 4M + 15 per (point, station)",
                                gflops=evals_jax * flop / 1e9, matmul_gflops=peak / 1e9,
                                fraction_of_matmul=evals_jax * flop / peak, max_rel_diff_vs_numpy=c_err,
@@ -391,11 +481,91 @@ def env_python_loop(step, reset, n_steps: int, t_max: int) -> Dict:
     return dict(env_steps_per_s=n_steps / dt, seconds=dt, warmup_s=warmup_s)
 
 
+def env_step_inputs(env: LocationEnv, n_envs: int, seed: int = 0):
+    """E = n_envs episodes mid-way (t = t_max / 2): feasible random stations, estimates within ~100 m
+    of the emitter, random actions, per-episode keys. -> (keys, EnvState, actions [E, L] int32, NumPy twins)."""
+    world = env.default_params().world
+    L = env.config.n_stations
+    rng = np.random.default_rng(seed)
+    stations = random_feasible_stations(seed, n_envs, L, world)
+    estimate = np.asarray(world.emitter) + rng.normal(0.0, 100.0, (n_envs, 2))
+    actions = rng.integers(0, env.config.n_actions, (n_envs, L)).astype(np.int32)
+    t = np.full(n_envs, env.config.t_max // 2, np.int32)
+    state = EnvState(stations=jnp.asarray(stations, jnp.float32), estimate=jnp.asarray(estimate, jnp.float32),
+                     t=jnp.asarray(t), bound=jnp.zeros(n_envs, jnp.float32))
+    np_state = ref.NpEnvState(stations=stations, estimate=estimate, t=t.astype(np.int64), bound=np.zeros(n_envs))
+    return jax.random.split(jax.random.PRNGKey(seed + 1), n_envs), state, jnp.asarray(actions), actions, np_state
+
+
+def env_step_programs(n_envs: int, t_max: int, fast: bool = False) -> Dict[str, object]:
+    """One ``env.step`` vmapped over ``n_envs`` episodes, and the statistics it draws, lowered
+    (with ``fast``, also the step of ``EnvConfig(t_max).fast()``)."""
+    env = LocationEnv(EnvConfig(t_max=t_max))
+    params = env.default_params()
+    keys, state, actions, _, _ = env_step_inputs(env, n_envs)
+    step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
+    fast_step = {}
+    if fast:
+        env_fast = LocationEnv(EnvConfig(t_max=t_max).fast())
+        fast_step = dict(step_fast=jax.jit(jax.vmap(env_fast.step, in_axes=(0, 0, 0, None))).lower(
+            keys, state, actions, params))
+
+    def statistic(keys, state, actions, params):  # what env.step's sense draws from the same keys
+        w = params.world
+        return jax.vmap(lambda k, s, a: sample_statistic(k, w.scenario(env.move(s, a, w))))(keys, state.stations,
+                                                                                             actions)
+
+    return dict(step=step.lower(keys, state, actions, params),
+                step_statistic=jax.jit(statistic).lower(keys, state, actions, params), **fast_step)
+
+
+def bench_env_step_numpy(sizes: Sizes, step, statistic, step_fast=None) -> Dict:
+    """The row env_steps_numpy_same: one vmapped env.step against ref.env_step_batched, same episodes."""
+    n, t_max = sizes.env_step_n_envs, sizes.env_steps
+    env = LocationEnv(EnvConfig(t_max=t_max))
+    params = env.default_params()
+    world = params.world
+    nworld = ref.from_world(world)
+    keys, state, actions, actions_np, np_state = env_step_inputs(env, n)
+    reps = max(5, sizes.repeats)
+    t_jax, cpu_jax = best_of(step, keys, state, actions, params, repeats=reps)
+    kw = dict(moves=ref.action_displacements(env.config.n_directions, env.config.distances), t_max=t_max,
+              bound_cap=env.config.bound_cap, n_track=env.config.n_track)
+    rng = np.random.default_rng(0)
+    t_np, cpu_np = best_of(lambda: ref.env_step_batched(nworld, np_state, actions_np, rng, **kw), repeats=reps)
+    # Agreement: the NumPy step fed the statistics dpdjax's step drew (float32 against float64).
+    obs, new, reward, done, _ = step(keys, state, actions, params)
+    u, noise_hat = statistic(keys, state, actions, params)
+    feats, central, np_new, np_reward, np_done, _ = ref.env_step_batched(
+        nworld, np_state, actions_np, statistic=(np.asarray(u), np.asarray(noise_hat)), **kw)
+    agree = dict(max_abs_diff_agent_features=float(np.max(np.abs(np.asarray(obs.agents) - feats))),
+                 max_abs_diff_central=float(np.max(np.abs(np.asarray(obs.central) - central))),
+                 max_station_diff_m=float(np.max(np.abs(np.asarray(new.stations) - np_new.stations))),
+                 max_estimate_diff_m=float(np.max(np.linalg.norm(np.asarray(new.estimate) - np_new.estimate, axis=-1))),
+                 max_rel_diff_bound=float(np.max(np.abs(np.asarray(new.bound) - np_new.bound) / np_new.bound)),
+                 max_abs_diff_reward=float(np.max(np.abs(np.asarray(reward) - np_reward))),
+                 done_equal=bool(np.all(np.asarray(done) == np_done)))
+    if step_fast is not None:  # the same environment with the fast kernels (same model, not the same bits)
+        t_fast, cpu_fast = best_of(step_fast, keys, state, actions, params, repeats=reps)
+        agree.update(fast_kernels_env_steps_per_s=n / t_fast, fast_kernels_cpu_seconds=cpu_fast,
+                     fast_kernels_ratio=t_np / t_fast)
+    return row("env_steps_numpy_same", group="env",
+               what=f"one env.step (move, true scenario, sample_statistic, features, 1 Newton tracker step, bound, "
+                    f"reward), vmapped over {n} episodes, jitted, f32",
+               dpdjax=n / t_jax, baseline=n / t_np, units="env-steps/s",
+               baseline_what=f"the same step in NumPy, vectorised over the {n} episodes (numpy_reference."
+                             f"env_step_batched: PCG64 normals and gamma draws, closed-form Newton derivatives), f64",
+               baseline_kind="same algorithm", target=">= 20x", target_kind="ratio", target_value=20.0,
+               extra=dict(n_envs=n, seconds=t_jax, cpu_seconds=cpu_jax, numpy_seconds=t_np, numpy_cpu_seconds=cpu_np,
+                          **agree))
+
+
 def bench_env(sizes: Sizes) -> Dict:
     steps = sizes.env_steps
     lowered = {f"rollout_{n}": rollout_program(n, steps).lower(jax.random.PRNGKey(0))
                for n in sizes.env_n_envs}  # benchmarks.env_throughput's random-policy rollout
     lowered.update(env_loop_programs(steps))
+    lowered.update(env_step_programs(sizes.env_step_n_envs, steps, fast=sizes.env_step_fast))
     log(f"env: compiling {len(lowered)} programs two at a time")
     progs = compile_all(lowered, concurrent=True)  # (their compile times are not reported as figures)
     log(f"env: one episode at a time from Python, {sizes.env_loop_steps} steps")
@@ -410,8 +580,12 @@ def bench_env(sizes: Sizes) -> Dict:
                         what=f"random policy, {n} episodes vmapped in one jitted scan (reset, obs, tracker, reward)",
                         dpdjax=r["env_steps_per_s"], baseline=base["env_steps_per_s"], units="env-steps/s",
                         baseline_what="one episode at a time, jitted step called from a Python loop",
+                        baseline_kind="unvectorised",
                         target=">= 250,000 env-steps/s (absolute)", target_kind="absolute", target_value=250_000.0,
                         extra=dict(n_envs=n, steps=steps, **r, baseline=base)))
+    log(f"env: one step of {sizes.env_step_n_envs} episodes, dpdjax against the batched NumPy step")
+    rows.append(bench_env_step_numpy(sizes, progs["step"][0], progs["step_statistic"][0],
+                                     progs["step_fast"][0] if "step_fast" in progs else None))
     return dict(rows=rows)
 
 
@@ -469,6 +643,7 @@ def bench_train(sizes: Sizes) -> Dict:
                 what=f"{sizes.train_preset} preset update (rollout + VDN/IB update), n_envs={train_config.n_envs}",
                 dpdjax=vec["env_steps_per_s"], baseline=base["env_steps_per_s"], units="env-steps/s",
                 baseline_what="the same update at n_envs=1, n_minibatches=1 (no vectorisation)",
+                baseline_kind="unvectorised",
                 target=">= 20,000 env-steps/s (absolute)", target_kind="absolute", target_value=20_000.0,
                 extra=dict(vectorised=vec, baseline=base)),
             row("train_compile", group="train", what=f"{sizes.train_preset} preset trainer (one-update chunk) compile",
@@ -525,14 +700,15 @@ def print_table(result: Dict) -> None:
     print(f"\n{m['cpu']}, {m['cores']} cores, jax {m['jax']} ({m['device']}), {m['date']}, "
           f"load {m['loadavg_start'][0]:.2f} -> {m['loadavg_end'][0]:.2f}"
           + (", QUICK sizes" if result["quick"] else ""))
-    head = f"{'row':<18} {'dpdjax':>14} {'baseline':>12} {'ratio':>10}  {'target':<34} {'met':<4} units"
+    head = (f"{'row':<28} {'dpdjax':>14} {'baseline':>12} {'ratio':>10}  {'baseline kind':<14} {'target':<34} "
+            f"{'met':<4} units")
     print(head)
     print("-" * len(head))
     for r in result["rows"]:
         met = "-" if r["met"] is None else ("yes" if r["met"] else "no")
         ratio = "-" if r["ratio"] is None else f"{r['ratio']:,.1f}x"
-        print(f"{r['name']:<18} {fmt(r['dpdjax']):>14} {fmt(r['baseline']):>12} {ratio:>10}  {r['target']:<34} "
-              f"{met:<4} {r['units']}")
+        print(f"{r['name']:<28} {fmt(r['dpdjax']):>14} {fmt(r['baseline']):>12} {ratio:>10}  "
+              f"{r['baseline_kind'] or '-':<14} {r['target']:<34} {met:<4} {r['units']}")
     for r in result["rows"]:
         e = r["extra"]
         if r["name"] == "dpd_estimate":
@@ -540,6 +716,21 @@ def print_table(result: Dict) -> None:
                   f"on the same {e['numpy_realisations']}: dpdjax {e['rmse_dpdjax_same_subset_m']:.3f} m, "
                   f"NumPy {e['rmse_numpy_m']:.3f} m (max difference {e['max_estimate_diff_same_subset_m']:.2g} m); "
                   f"bound {e['error_bound_m']:.3f} m")
+        if r["name"] == "dpd_estimate_numpy_same":
+            print(f"  dpd_estimate_numpy_same: on the same {e['numpy_realisations']} realisations RMSE dpdjax "
+                  f"{e['rmse_dpdjax_same_subset_m']:.3f} m, NumPy {e['rmse_numpy_m']:.3f} m (max difference "
+                  f"{e['max_estimate_diff_same_subset_m']:.2g} m)")
+            if "dpdjax_lax_map_estimates_per_s" in e:
+                print(f"  dpd_estimate_numpy_same: dpdjax under lax.map (batches of {e['dpdjax_lax_map_batch']}) "
+                      f"{e['dpdjax_lax_map_estimates_per_s']:,.0f} estimates/s, {e['dpdjax_lax_map_ratio']:.1f}x the "
+                      f"NumPy estimator")
+        if r["name"] == "env_steps_numpy_same":
+            print(f"  env_steps_numpy_same: fed dpdjax's draws, the NumPy step differs by at most "
+                  f"{e['max_abs_diff_central']:.2g} in the central observation, {e['max_estimate_diff_m']:.2g} m in "
+                  f"the estimate, {e['max_rel_diff_bound']:.2g} relative in the bound")
+            if "fast_kernels_env_steps_per_s" in e:
+                print(f"  env_steps_numpy_same: with EnvConfig().fast() {e['fast_kernels_env_steps_per_s']:,.0f} "
+                      f"env-steps/s, {e['fast_kernels_ratio']:.1f}x the NumPy step")
         if r["name"] == "dpd_cost":
             ns = e["ns_per_element"]
             print(f"  dpd_cost: {e['gflops']:.2f} GFLOP/s by the model {e['flop_model']} ({e['flops_per_eval']} FLOP), "

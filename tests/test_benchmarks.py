@@ -14,8 +14,9 @@ from benchmarks import numpy_reference as ref
 from benchmarks.run import QUICK, expected_rows
 from conftest import random_scene
 from dpdjax.crlb import crlb, error_bound
-from dpdjax.estimator import dpd_cost
-from dpdjax.physics import World, mean_signal, synthesize
+from dpdjax.env import EnvConfig, EnvState, LocationEnv
+from dpdjax.estimator import dpd_cost, estimate
+from dpdjax.physics import World, mean_signal, response, sample_statistic, synthesize
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -70,6 +71,101 @@ def test_numpy_estimator_recovers_the_emitter_from_noise_free_data(x64):
     assert np.linalg.norm(p - np.asarray(world.emitter)) < 1.0
 
 
+def f64(tree):
+    """A pytree's float32 / complex64 leaves as float64 / complex128."""
+    up = {jnp.dtype(jnp.float32): jnp.float64, jnp.dtype(jnp.complex64): jnp.complex128}
+    return jax.tree_util.tree_map(lambda x: x.astype(up.get(x.dtype, x.dtype)), tree)
+
+
+# The same-algorithm baselines (rows *_numpy_same): in float64 they equal dpdjax's float64 results
+# to rounding, which checks that they compute the same algorithm, not just similar numbers.
+def test_numpy_closed_form_bounds_and_gradients_equal_dpdjax(x64):
+    world = f64(World.create(n_elements=4))
+    nworld = ref.from_world(world)
+    rng = np.random.default_rng(0)
+    stations = rng.uniform(-5e3, 5e3, (64, 3, 2))
+    stations[0, 0] = 0.0  # a station at the centre (the axis rule's guard)
+    stations[1, 1] = world.emitter  # and one on the emitter (range floors)
+    bound_of = lambda s, w: error_bound(w.scenario(s))
+    fns = jax.jit(jax.vmap(lambda s, w: (bound_of(s, w), jax.grad(bound_of)(s, w)), in_axes=(0, None)))
+    b, g = (np.asarray(x) for x in fns(jnp.asarray(stations), world))
+    b_np = ref.error_bounds_closed_form(nworld, stations)
+    ok = np.isfinite(b)
+    assert np.array_equal(ok, np.isfinite(b_np)) and ok.sum() >= 60
+    assert np.max(np.abs(b_np[ok] / b[ok] - 1)) <= 1e-12
+    assert abs(ref.bound_of_stations(nworld, stations[5]) / b_np[5] - 1) <= 1e-8  # = eq. 15
+    g_np = ref.error_bound_gradients(nworld, stations[2:])  # central differences (1 cm)
+    err = np.linalg.norm((g[2:] - g_np).reshape(62, -1), axis=1) / np.linalg.norm(g[2:].reshape(62, -1), axis=1)
+    assert np.max(err[np.isfinite(b[2:])]) <= 1e-6
+
+
+def test_numpy_fft_newton_estimator_equals_dpdjax(x64):
+    world = f64(World.create(emitter=(1234.5, -2345.6), snr_db=0.0))
+    sc = world.scenario(jnp.array([[4000.0, 3000.0], [-3500.0, 1000.0], [500.0, 4500.0]]))
+    h = world.half_extent
+    bounds = ((-h, h), (-h, h))
+    z = jax.vmap(synthesize, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(3), 3), sc)
+    p = np.asarray(jax.jit(jax.vmap(lambda zz, s: estimate(zz, s, bounds=bounds), in_axes=(0, None)))(z, sc))
+    p_np = ref.estimate_fft_newton(np.asarray(z), ref.from_scenario(sc), bounds=bounds, chunk=2)
+    assert np.max(np.abs(p_np - p)) <= 1e-6
+    assert np.max(np.linalg.norm(p - np.asarray(world.emitter), axis=1)) < 200.0  # found the peak, not a sidelobe
+    np.testing.assert_allclose(ref.estimate_fft_newton(np.asarray(z[0]), ref.from_scenario(sc), bounds=bounds),
+                               p[0], atol=1e-6)  # one realisation
+
+
+def test_numpy_env_step_equals_dpdjax(x64):
+    env = LocationEnv(EnvConfig(t_max=10))
+    params = f64(env.default_params())
+    world, nworld = params.world, ref.from_world(params.world)
+    E, L = 16, env.config.n_stations
+    rng = np.random.default_rng(1)
+    stations = rng.uniform(-5e3, 5e3, (E, L, 2))
+    stations[0, 0] = (900.0, 0.0)  # pushed out of the forbidden disc by the move's projection
+    estimate0 = rng.normal(0.0, 150.0, (E, 2))
+    actions = rng.integers(0, env.config.n_actions, (E, L)).astype(np.int32)
+    actions[0, 0] = 0
+    t = np.arange(E) % 11  # some episodes end on this step
+    state = EnvState(stations=jnp.asarray(stations), estimate=jnp.asarray(estimate0), t=jnp.asarray(t, jnp.int32),
+                     bound=jnp.zeros(E))
+    keys = jax.random.split(jax.random.PRNGKey(2), E)
+
+    def run(keys, state, actions, params):
+        w = params.world
+        stat = jax.vmap(lambda k, s, a: sample_statistic(k, w.scenario(env.move(s, a, w))))(keys, state.stations,
+                                                                                          actions)
+        return jax.vmap(env.step, in_axes=(0, 0, 0, None))(keys, state, actions, params), stat
+
+    (obs, new, reward, done, info), (u, noise_hat) = jax.jit(run)(keys, state, jnp.asarray(actions), params)
+    moves = ref.action_displacements(env.config.n_directions, env.config.distances)
+    np_state = ref.NpEnvState(stations, estimate0, t, np.zeros(E))
+    feats, central, np_new, np_reward, np_done, np_info = ref.env_step_batched(
+        nworld, np_state, actions, moves=moves, t_max=env.config.t_max, statistic=(np.asarray(u), np.asarray(noise_hat)))
+    np.testing.assert_allclose(np_new.stations, new.stations, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np_new.estimate, new.estimate, rtol=0, atol=1e-6)
+    assert np.max(np.linalg.norm(np_new.estimate - estimate0, axis=1)) > 1.0  # the tracker moved
+    np.testing.assert_allclose(np_new.bound, new.bound, rtol=1e-12)
+    np.testing.assert_allclose(np_reward, reward, rtol=0, atol=1e-12)
+    t_col = np.arange(feats.shape[-1]) == 2  # dpdjax's t / t_max is float32 (int32 t) even under x64
+    np.testing.assert_allclose(feats[..., ~t_col], np.asarray(obs.agents)[..., ~t_col], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(feats[..., t_col], np.asarray(obs.agents)[..., t_col], rtol=0, atol=1e-7)
+    np.testing.assert_allclose(central[:, -2:], obs.central[:, -2:], rtol=0, atol=1e-6)  # the estimate / h
+    assert np.array_equal(np_new.t, new.t) and np.array_equal(np_done, done) and np_done.any()
+    assert np.array_equal(np_info["in_low_snr"], info["in_low_snr"])
+    np.testing.assert_allclose(np_info["estimate_error"], info["estimate_error"], rtol=0, atol=1e-6)
+    # The NumPy sampler: u ~ CN(b gamma, sigma^2 / S_j I_M), sigma_hat^2 ~ sigma^2 Gamma(dof) / dof.
+    n = 4000
+    st = np.broadcast_to(stations[3], (n, L, 2))
+    angles, gains, noise_var, _ = ref._world_fields(nworld, st)
+    u_np, nh_np = ref.sample_statistic_batched(np.random.default_rng(4), nworld, st, angles, gains, noise_var)
+    sc = world.scenario(jnp.asarray(stations[3]))
+    mean = np.asarray(sc.gains[:, None, None] * response(sc, sc.emitter))
+    var = noise_var[0][:, None, None] / np.sum(np.abs(nworld.waveform) ** 2, 1)[:, None]  # [L, J, 1]
+    assert np.max(np.abs(u_np.mean(0) - mean) / np.sqrt(var / n)) < 5.0
+    np.testing.assert_allclose(np.mean(np.abs(u_np - mean) ** 2 / var, axis=(0, 2, 3)), 1.0, atol=0.02)
+    dof = (nworld.waveform.shape[1] - 1) * nworld.waveform.shape[0] * nworld.n_elements
+    np.testing.assert_allclose(nh_np.mean(0) / noise_var[0], 1.0, atol=5 * np.sqrt(2.0 / dof / n))
+
+
 def test_quick_benchmark_run_writes_the_rows(tmp_path):
     out = tmp_path / "results.json"
     # The train group (two more trainer compiles, ~1 min of the suite) runs in the full suite only.
@@ -88,6 +184,17 @@ def test_quick_benchmark_run_writes_the_rows(tmp_path):
         np.testing.assert_allclose(r["ratio"], r["dpdjax"] / r["baseline"], rtol=1e-12, err_msg=r["name"])
         want = {"ratio": r["ratio"], "absolute": r["dpdjax"], None: None}[r["target_kind"]]
         assert r["met"] == (None if want is None else want >= r["target_value"]), r
+        assert r["baseline_kind"] in ("same algorithm", "textbook", "unvectorised"), r
+    for name in ("crlb_error_bound_numpy_same", "crlb_gradient_numpy_same", "dpd_estimate_numpy_same",
+                 "env_steps_numpy_same"):
+        assert rows[name]["baseline_kind"] == "same algorithm", name
+    # The same-algorithm rows compare with the dpdjax figure of the row they pair with, measured once.
+    for same, base in (("crlb_error_bound_numpy_same", "crlb_error_bound"), ("crlb_gradient_numpy_same", "crlb_gradient"),
+                       ("dpd_estimate_numpy_same", "dpd_estimate")):
+        assert rows[same]["dpdjax"] == rows[base]["dpdjax"], same
+    e_same = rows["env_steps_numpy_same"]["extra"]
+    assert e_same["max_abs_diff_central"] < 1e-4 and e_same["max_rel_diff_bound"] < 1e-4 and e_same["done_equal"]
+    assert e_same["max_estimate_diff_m"] < 0.1  # float32 Newton step of up to 200 m against float64
     # Each throughput is the work done over the best time it reports.
     e = rows["crlb_error_bound"]["extra"]
     np.testing.assert_allclose(rows["crlb_error_bound"]["dpdjax"], e["geometries"] / e["seconds"], rtol=1e-12)
@@ -100,6 +207,9 @@ def test_quick_benchmark_run_writes_the_rows(tmp_path):
         np.testing.assert_allclose(r["baseline"], r["extra"]["baseline"]["env_steps_per_s"], rtol=1e-12)
     # float32 dpdjax against the float64 references
     assert rows["crlb_error_bound"]["extra"]["max_rel_diff_vs_numpy"] < 1e-4
+    assert rows["crlb_error_bound_numpy_same"]["extra"]["max_rel_diff_vs_numpy"] < 1e-4
+    assert rows["crlb_gradient_numpy_same"]["extra"]["max_rel_diff_vs_numpy"] < 1e-2
+    assert rows["dpd_estimate_numpy_same"]["extra"]["max_estimate_diff_same_subset_m"] < 1.0
     assert rows["crlb_gradient"]["extra"]["max_rel_diff_vs_numpy"] < 1e-2
     assert rows["dpd_cost"]["extra"]["max_rel_diff_vs_numpy"] < 1e-4
     assert e["max_estimate_diff_same_subset_m"] < 1.0  # equal accuracy: the same estimates
