@@ -27,7 +27,7 @@ from flax import serialization
 
 from dpdjax.config import HParams, TrainConfig, config_to_dict, hparams_to_dict
 from dpdjax.runio import (CHECKPOINTS, SUMMARY_FILE, atomic_write_json, jsonable, metrics_arrays, read_run,
-                          read_run_config, run_config)
+                          normalize_run_config, read_run_config, run_config)
 from dpdjax.signals import interruptible, signal_name
 from dpdjax.timing import timed
 from dpdjax.train import make_train
@@ -162,7 +162,7 @@ def train_run_dir(directory: Path, config: TrainConfig, hparams: HParams, seed: 
     (a finished run of another config or HParams is refused)."""
     directory = Path(directory)
     if (directory / SUMMARY_FILE).exists():
-        if read_run_config(str(directory)) != run_config(config, hparams, preset=preset, seed=seed):
+        if normalize_run_config(read_run_config(str(directory))) != run_config(config, hparams, preset=preset, seed=seed):
             raise RuntimeError(f"{directory} holds a finished run of another config or HParams; "
                                "move it away or use another --runs / --cache")
         return

@@ -314,3 +314,21 @@ def test_ablation_runs_a_variant_and_tests_it_against_the_default(tmp_path):
     assert row["verdict"] == ablation.verdict(w)
     assert "| no ratio clip |" in (tmp_path / "ablation.md").read_text()
     assert (tmp_path / "ablation.png").stat().st_size > 10_000
+
+
+def test_a_finished_run_of_an_older_config_is_reused_not_refused(tmp_path):
+    """train_run_dir compares configs after filling in fields added since a run was written
+    (its config.json lacks them): a finished run of the same setup is reused, another seed is
+    refused."""
+    from dpdjax.config import PRESETS
+    from dpdjax.runio import run_config
+    from experiments.runs import train_run_dir
+    p = PRESETS["test"]
+    saved = run_config(p.config, p.hparams, preset="test", seed=0)
+    for field in ("trig", "tracker_derivatives", "reset_refine", "materialize"):  # fields added later
+        del saved["train"]["env"][field]
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    (tmp_path / "summary.json").write_text("{}")
+    train_run_dir(tmp_path, p.config, p.hparams, 0, preset="test")  # returns: nothing to train
+    with pytest.raises(RuntimeError, match="another config"):
+        train_run_dir(tmp_path, p.config, p.hparams, 1, preset="test")
