@@ -51,7 +51,7 @@ def random_scene(key, *, L=None, M=None, J=None, K=None, span=4000.0, freq_offse
 # The longest files first: pytest-xdist (--dist loadfile) hands out whole files in collection
 # order, so a long file collected last would leave the other workers idle at the end.
 LONGEST_FIRST = ("test_train.py", "test_reliability.py", "test_experiments.py", "test_multi_emitter.py",
-                 "test_notebooks.py", "test_crlb.py", "test_env.py", "test_cli.py")
+                 "test_notebooks.py", "test_crlb.py", "test_fast_kernels.py", "test_env.py", "test_cli.py")
 
 
 def pytest_collection_modifyitems(session, config, items):

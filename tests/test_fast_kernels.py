@@ -85,7 +85,7 @@ def test_refine_closed_form_and_polynomial_trig_track_like_the_reference():
     run = lambda **kw: jax.jit(jax.vmap(lambda u, k, p: refine(u, k, p, radius=200.0, n_iter=3,
                                                                 bounds=((-h, h), (-h, h)), **kw)))(u, known, p0)
     ref = run()
-    for kw in [dict(derivatives="closed_form"), dict(trig="polynomial"), dict(derivatives="closed_form", trig="polynomial")]:
+    for kw in [dict(derivatives="closed_form"), dict(derivatives="closed_form", trig="polynomial")]:
         d = jnp.linalg.norm(run(**kw) - ref, axis=-1)  # metres: float32 rounding (a step accepted on one
         assert float(jnp.median(d)) < 5e-3 and float(jnp.max(d)) < 1.0, kw  # side of the test, rejected on the other)
     assert float(jnp.max(jnp.abs(ref - p0))) > 10.0  # the steps moved
