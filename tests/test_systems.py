@@ -120,3 +120,54 @@ def test_unknown_t0_estimate_is_exact_on_noise_free_data_anywhere(x64):
         worst_t0 = max(worst_t0, abs(dt - round(dt)) * period)
     assert worst < 0.01, worst
     assert worst_t0 * 299_792_458.0 < 0.01, worst_t0  # t0 exact modulo the delay period
+
+
+# ---------------------------------------------------------------------------------------
+# TWO-STEP ESTIMATORS
+# ---------------------------------------------------------------------------------------
+def _scene(key, L, M):
+    """A random geometry anywhere on the map (vmappable: no validation), random axes and gains."""
+    from dpdjax.physics import Scenario, centred_freqs, unit_waveform
+    ks = jax.random.split(key, 5)
+    return Scenario(stations=jax.random.uniform(ks[0], (L, 2), minval=-5000.0, maxval=5000.0),
+                    array_angles=jax.random.uniform(ks[1], (L,), minval=-np.pi, maxval=np.pi),
+                    emitter=jax.random.uniform(ks[2], (2,), minval=-4900.0, maxval=4900.0),
+                    freqs=centred_freqs(), waveform=unit_waveform(ks[3]),
+                    gains=jnp.exp(2j * jnp.pi * jax.random.uniform(ks[4], (L,))), noise_var=jnp.ones(L),
+                    n_elements=M)
+
+
+def test_two_step_estimators_are_exact_on_noise_free_data(x64):
+    """Bearing triangulation (dpd statistic and aoa snapshots) and Chan + Gauss-Newton TDOA (with an
+    unknown transmit time) recover the emitter within 1e-6 m on random geometries."""
+    from dpdjax import two_step
+
+    def errors(key, L, M):
+        sc = _scene(key, L, M)
+        u = sc.gains[:, None, None] * response(sc, sc.emitter)
+        t0 = jax.random.uniform(jax.random.fold_in(key, 1), (), minval=-1e-4, maxval=1e-4)
+        z = systems.steering(sc, sc.emitter)[:, None, :] * jnp.exp(2j * jnp.arange(5.0))[None, :, None]
+        out = [two_step.estimate_bearing_two_step(u, sc), two_step.estimate_aoa_two_step(z, sc),
+               two_step.estimate_tdoa_two_step(systems.apply_transmit_time(u, sc.freqs, t0), sc)]
+        return jnp.stack([jnp.linalg.norm(p - sc.emitter) for p in out])
+
+    for (L, M), seed in (((4, 2), 0), ((5, 3), 1)):
+        keys = jax.random.split(jax.random.PRNGKey(seed), 12)
+        err = np.asarray(jax.jit(jax.vmap(lambda k: errors(k, L, M)))(keys))
+        assert np.max(err) < 1e-6, (L, M, err.max(axis=0))
+
+
+def test_chan_three_stations_returns_both_hyperbola_intersections(x64):
+    """With three stations two TDOAs fix two hyperbolae that can cross twice: the truth is a root."""
+    from dpdjax import two_step
+    keys = jax.random.split(jax.random.PRNGKey(3), 8)
+
+    def err(k):
+        sc = _scene(k, 3, 2)
+        r = jnp.linalg.norm(sc.emitter - sc.stations, axis=1)
+        cands, valid = two_step.chan_tdoa(sc.stations, r[1:] - r[0], jnp.eye(2))
+        return jnp.min(jnp.where(valid, jnp.linalg.norm(cands - sc.emitter, axis=1), jnp.inf))
+
+    assert float(jnp.max(jax.jit(jax.vmap(err))(keys))) < 1e-6
+    with pytest.raises(ValueError, match="^stations"):
+        two_step.tdoa_fix(jnp.zeros((2, 2)), jnp.zeros(2), jnp.ones(2))
