@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from dpdjax import rng
+import dpdjax.rng as rng
 from dpdjax.fastmath import cis, check_trig
 
 Array = jax.Array

@@ -67,7 +67,7 @@ from typing import Tuple
 import jax
 import jax.numpy as jnp
 
-from dpdjax import rng
+import dpdjax.rng as rng
 from dpdjax.crlb import MIN_RANGE, _safe_inv2, _trace_inv2, waveform_constants
 from dpdjax.crlb import fisher_information as _dpd_fisher
 from dpdjax.estimator import (DEFAULT_N_REFINE, DEFAULT_RESOLUTION, Bounds, _ranges_and_steering,
