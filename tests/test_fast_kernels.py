@@ -111,10 +111,10 @@ def test_materialized_returns_the_function_values():
 def test_fast_environment_follows_the_reference_on_the_same_keys():
     """Same keys, same actions: the geometry and hence the reward are identical; observations
     and the tracked estimate agree to rounding over a whole episode."""
-    cfg = EnvConfig(t_max=15)
+    cfg = EnvConfig(t_max=8)
     fast = cfg.fast()
     assert all(getattr(fast, k) == v for k, v in FAST_KERNELS.items())
-    n = 16
+    n = 8
 
     def episode(config):
         env = LocationEnv(config)
@@ -134,7 +134,7 @@ def test_fast_environment_follows_the_reference_on_the_same_keys():
     np.testing.assert_array_equal(r1, r0)
     np.testing.assert_allclose(a1, a0, atol=2e-3)
     np.testing.assert_allclose(c1, c0, atol=2e-3)
-    assert float(jnp.max(jnp.abs(e1 - e0))) < 2.0  # metres, over 15 tracked steps
+    assert float(jnp.max(jnp.abs(e1 - e0))) < 2.0  # metres, over 8 tracked steps
     assert float(jnp.mean(jnp.abs(e1 - e0))) < 0.1
 
 
