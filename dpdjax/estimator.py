@@ -106,6 +106,8 @@ def _ranges_and_steering(scenario: Scenario, points: Array, trig: str = "xla") -
     axis = jnp.stack([jnp.cos(scenario.array_angles), jnp.sin(scenario.array_angles)], -1)  # [L, 2]
     cos_theta = jnp.where(pos, jnp.sum(diff * axis[None], -1) / jnp.where(pos, r, 1.0), 0.0)  # [G, L]
     d = jnp.asarray(element_offsets(scenario.n_elements, scenario.carrier_hz), dtype=r.dtype)
+    # "xla" keeps the reference expressions exactly as they were (their complex products round
+    # differently from phase_factor(x, "xla")), so the reference path stays bit-identical.
     if check_trig(trig) == "xla":
         steer_conj = jnp.exp(-1j * wavenumber(scenario.carrier_hz) * cos_theta[..., None] * d)  # [G, L, M]
     else:
