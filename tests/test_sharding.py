@@ -61,7 +61,10 @@ def test_sharded_runs_match_single_device():
     procs = {}
     counts = [int(n) for n in os.environ.get("DPDJAX_TEST_DEVICES", "4").split(",")]
     for n in counts:
-        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}", JAX_PLATFORMS="cpu",
+        # Keep this process's XLA flags (the suite's optimisation level, conftest.py) and add the
+        # device count: replacing them would compile the subprocess at full optimisation.
+        flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={n}".strip()
+        env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu",
                    PYTHONPATH=os.pathsep.join([os.path.dirname(os.path.abspath(__file__)),
                                                os.environ.get("PYTHONPATH", "")]))
         procs[n] = subprocess.Popen([sys.executable, "-c", SCRIPT, str(n)], env=env,
