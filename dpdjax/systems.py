@@ -56,7 +56,8 @@ information of the noise-free mean, 2 Re(J^H W^-1 J), J = ``jax.jacfwd`` of the 
 N sum_l tr(R_l^-1 dR_l R_l^-1 dR_l) over (x, y, P_1..P_L), then the Schur complement.
 
 Estimator for unknown t0 (:func:`estimate_unknown_t0`): joint ML over (p, t0), see
-:func:`cost_unknown_t0`.
+:func:`cost_unknown_t0`. Direct estimator for aoa (:func:`estimate_aoa_direct`): ML over p of the
+product of the per-station laws, the powers concentrated out (:func:`aoa_log_likelihood`).
 """
 
 from __future__ import annotations
@@ -485,8 +486,66 @@ def estimate_unknown_t0(u: Array, scenario: Scenario, *, bounds: Bounds, resolut
     return th[:2], th[2] / SPEED_OF_LIGHT
 
 
+# ---------------------------------------------------------------------------------------
+# AOA: DIRECT (SINGLE-STEP) ML ESTIMATOR
+# ---------------------------------------------------------------------------------------
+# The aoa model's law is the product of the per-station laws CN(0, R_l), R_l = P_l a_l a_l^H
+# + sigma_l^2 I. With the sample covariance Rhat_l = sum_n z_l(n) z_l(n)^H / N and
+# g_l(p) = a_l(p)^H Rhat_l a_l(p), the log-likelihood of one station is, up to constants,
+#     -N [log(sigma^2 + M P) - P g / (sigma^2 (sigma^2 + M P))];
+# maximising over P >= 0 gives sigma^2 + M Phat = g / M where that exceeds sigma^2 (else Phat = 0),
+# and the concentrated log-likelihood relative to P = 0 is N h(t_l), t_l = g_l / (M sigma_l^2),
+#     h(t) = t - 1 - log t for t > 1,  0 otherwise
+# (continuously differentiable: h(1) = h'(1) = 0). The direct ML position maximises
+# sum_l N h(t_l(p)): every station's beam power read at the bearing p implies, weighted by the
+# evidence that the station sees the source at all. Two-step triangulation instead decides each
+# station's bearing first (dpdjax.two_step.estimate_aoa_two_step).
+
+
+def aoa_log_likelihood(cov: Array, scenario: Scenario, points: Array) -> Array:
+    """Concentrated aoa log-likelihood sum_l N h(t_l(p)) at points [G, 2] m.  -> [G].
+
+    cov [L, M, M]: the sample covariances sum_n z_l(n) z_l(n)^H / N of the snapshots (N = J K).
+    See the comment above for h and t. Uses stations, axes, noise_var and the array constants;
+    never emitter or gains.
+    """
+    a = jax.vmap(lambda p: steering(scenario, p))(points)  # [G, L, M]
+    g = jnp.real(jnp.einsum("glm,lmn,gln->gl", jnp.conj(a), cov.astype(a.dtype), a))
+    t = g / (scenario.n_elements * scenario.noise_var.astype(g.dtype))
+    above = t > 1
+    t_safe = jnp.where(above, t, 1.0)
+    h = jnp.where(above, t_safe - 1 - jnp.log(t_safe), 0.0)
+    return scenario.n_bins * scenario.n_snapshots * jnp.sum(h, -1)
+
+
+@functools.partial(jax.jit, static_argnames=("bounds", "resolution", "n_refine", "n_candidates"))
+def estimate_aoa_direct(z: Array, scenario: Scenario, *, bounds: Bounds, resolution: float = DEFAULT_RESOLUTION,
+                        n_refine: int = DEFAULT_N_REFINE, n_candidates: int = 4) -> Array:
+    """Direct (single-step) ML position of the aoa model from snapshots z [L, N, M].  -> [2] m.
+
+    1. :func:`aoa_log_likelihood` on a regular grid over ``bounds`` (spacing ``resolution``).
+    2. The ``n_candidates`` best 3x3 local maxima are each refined by trust-region Newton on
+       the negative log-likelihood (clipped to ``bounds``).
+    3. The refined candidate with the largest likelihood wins.
+
+    Never reads ``scenario.emitter`` or ``scenario.gains`` (the powers are concentrated out).
+    """
+    dtype = jnp.real(z).dtype
+    cov = jnp.einsum("lnm,lnk->lmk", z, jnp.conj(z)) / z.shape[1]
+    pts, shape = grid_points(bounds, resolution)
+    pts = pts.astype(dtype)
+    ll = aoa_log_likelihood(cov, scenario, pts)
+    k = min(n_candidates, pts.shape[0])
+    _, idx = jax.lax.top_k(_local_maxima(ll, shape), k)
+    neg = lambda p: -aoa_log_likelihood(cov, scenario, p[None])[0]
+    lo = jnp.array([bounds[0][0], bounds[1][0]], dtype)
+    hi = jnp.array([bounds[0][1], bounds[1][1]], dtype)
+    refined = jax.vmap(lambda p: _trust_newton(neg, p, resolution, n_refine, lo, hi))(pts[idx])
+    return refined[jnp.argmin(jax.vmap(neg)(refined))]
+
+
 __all__ = ["SYSTEMS", "check_system", "apply_transmit_time", "mean_signal_unknown_t0", "aoa_power", "steering",
            "aoa_covariance", "synthesize_aoa", "fisher_unknown_t0_joint", "fisher_unknown_t0", "fisher_aoa",
            "aoa_fisher_deterministic", "fisher_information", "crlb", "error_bound", "slepian_bangs",
            "slepian_bangs_aoa_deterministic", "cost_unknown_t0", "profile_cost_unknown_t0",
-           "estimate_unknown_t0"]
+           "estimate_unknown_t0", "aoa_log_likelihood", "estimate_aoa_direct"]

@@ -27,6 +27,9 @@ Step 2, the fix:
   then Levenberg-Marquardt Gauss-Newton on the cos(theta) model
   sum_l F_c,l (c_l - u_l . e_l(p))^2. The candidate with the smallest final cost wins: the
   wrong front/back choices do not fit the cosines.
+* **TOA + bearing fix** (:func:`toa_bearing_fix`, known transmit time: the dpd system). Gauss-Newton
+  on the absolute ranges c tau_l (wrapped modulo c / df) and the cosines together, each weighted
+  by its information, from the linear range-intersection start and the triangulation start.
 * **TDOA fix** (:func:`tdoa_fix`). Range differences d_i = c (tau_i - tau_ref) against a reference
   station, with their full covariance (the reference's error is common to all). Chan & Ho
   (1994) two-stage closed form for L >= 4 (for L = 3: the linear equations give p as a function
@@ -35,8 +38,9 @@ Step 2, the fix:
   difference has two candidates within the physical limit |d_i| <= ||p_i - p_ref||; all
   combinations are tried and the best weighted fit wins.
 
-Both are asymptotically efficient for their own measurements: triangulation attains the aoa
-bound (:func:`dpdjax.systems.fisher_aoa`), the TDOA fix the information of the delays alone.
+All are asymptotically efficient for their own measurements: triangulation attains the aoa
+bound (:func:`dpdjax.systems.fisher_aoa`), the TOA + bearing fix the dpd bound, the TDOA fix the
+information of the delays alone.
 """
 
 from __future__ import annotations
@@ -401,6 +405,49 @@ def tdoa_fix(stations: Array, delays: Array, delay_info: Array, *, period: float
     return ps[jnp.argmin(jnp.where(near, dist, jnp.inf))]
 
 
+def toa_bearing_fix(stations: Array, array_angles: Array, delays: Array, delay_info: Array, cosines: Array,
+                    cosine_info: Array, *, period: float | Array | None = None, bounds: Bounds | None = None,
+                    n_iter: int = 12) -> Array:
+    """Position from absolute arrival times and direction cosines (known transmit time).  -> [2] m.
+
+    stations [L, 2] m (L >= 3); delays [L] s (t0 = 0: tau_l = r_l / c), each known modulo
+    ``period`` (1/df; None: not wrapped), with Fisher information delay_info [L] 1/s^2; cosines
+    [L] (c_l = u_l . e_l) with information cosine_info [L]. Gauss-Newton on
+        sum_l delay_info_l / c^2 rho_l(p)^2 + sum_l cosine_info_l (c_l - u_l . e_l(p))^2,
+    rho_l = c tau_l - r_l(p) wrapped into [-c period / 2, c period / 2), from two starts: the
+    linear least-squares range (spherical) intersection, r_l^2 = ||p - p_l||^2 differenced
+    against station 0 and weighted by the delay information, and bearing triangulation
+    (:func:`triangulate`). The lower final cost (inside ``bounds``, if given) wins. Each
+    station's data inform p only through (tau_l, c_l), whose information is block-diagonal
+    (the bearing phase is orthogonal to the delay), so this fix is asymptotically efficient for
+    the dpd system.
+    """
+    L = stations.shape[0]
+    if L < 3:
+        raise ValueError(f"stations: a 2-D range-intersection start needs at least 3 stations, got {L}")
+    axis = jnp.stack([jnp.cos(array_angles), jnp.sin(array_angles)], -1)
+    rng_m = SPEED_OF_LIGHT * delays
+    span = None if period is None else SPEED_OF_LIGHT * period
+    wrap = (lambda x: x) if span is None else (lambda x: jnp.mod(x + span / 2, span) - span / 2)
+
+    def residual(p):
+        r, e = _ranges(stations, p)
+        return jnp.concatenate([wrap(rng_m - r), cosines - jnp.sum(axis * e, -1)])
+
+    weight = jnp.diag(jnp.concatenate([delay_info / SPEED_OF_LIGHT ** 2, cosine_info]))
+    # Spherical intersection: 2 (p_l - p_0) . p = |p_l|^2 - |p_0|^2 - r_l^2 + r_0^2, l = 1..L-1.
+    k = jnp.sum(stations * stations, -1)
+    a = 2 * (stations[1:] - stations[0])
+    b = k[1:] - k[0] - rng_m[1:] ** 2 + rng_m[0] ** 2
+    w = delay_info[1:] / jnp.maximum(rng_m[1:], 1.0) ** 2
+    p_lin, ok = _solve2(jnp.einsum("l,li,lj->ij", w, a, a), jnp.einsum("l,li,l->i", w, a, b))
+    p_lin = jnp.where(ok, p_lin, jnp.mean(stations, 0))
+    p_tri = triangulate(stations, array_angles, cosines, cosine_info, bounds=bounds, n_iter=n_iter)
+    ps, costs = jax.vmap(lambda p0: gauss_newton(residual, weight, p0, n_iter))(jnp.stack([p_lin, p_tri]))
+    costs = jnp.where(jnp.isfinite(costs) & jax.vmap(lambda p: _in_bounds(p, bounds, 0.0))(ps), costs, jnp.inf)
+    return ps[jnp.argmin(costs)]
+
+
 # ---------------------------------------------------------------------------------------
 # END-TO-END TWO-STEP ESTIMATORS
 # ---------------------------------------------------------------------------------------
@@ -434,6 +481,21 @@ def estimate_tdoa_two_step(u: Array, scenario: Scenario, *, bounds: Bounds | Non
     return tdoa_fix(scenario.stations, tau, info, period=period, ref=ref, bounds=bounds)
 
 
+def estimate_toa_two_step(u: Array, scenario: Scenario, *, bounds: Bounds | None = None) -> Array:
+    """TOA + bearing two-step fix from the eq. 12 statistic u [L, J, M] (dpd data, known t0).  -> [2] m.
+
+    Per-station delays (:func:`station_delays`, modulo 1/df) and direction cosines
+    (:func:`station_cosines`), each with its information, then :func:`toa_bearing_fix`. Uniform bins.
+    """
+    tau, tau_info = station_delays(u, scenario)
+    cov = covariance_from_statistic(u, scenario)
+    c = station_cosines(cov, scenario)
+    period = 1.0 / (scenario.freqs[1] - scenario.freqs[0])
+    return toa_bearing_fix(scenario.stations, scenario.array_angles, tau, tau_info, c,
+                           cosine_information(cov, c, scenario, "statistic"), period=period, bounds=bounds)
+
+
 __all__ = ["covariance_from_statistic", "covariance_from_snapshots", "beam_power", "station_cosines",
            "cosine_information", "station_delays", "gauss_newton", "triangulate", "chan_tdoa", "tdoa_fix",
-           "estimate_aoa_two_step", "estimate_bearing_two_step", "estimate_tdoa_two_step"]
+           "toa_bearing_fix", "estimate_aoa_two_step", "estimate_bearing_two_step", "estimate_tdoa_two_step",
+           "estimate_toa_two_step"]
