@@ -5,6 +5,8 @@
     python -m experiments.fig7_geometry        --preset {quick,paper} --out DIR [--runs runs] [--seed 0]
     python -m experiments.compare_methods      --preset {quick,paper} --out DIR [--runs runs] [--seeds ...]
     python -m experiments.gap_sharing          --out DIR RUN_DIR [RUN_DIR ...]
+    python -m experiments.dpd_vs_two_step      --preset {quick,paper} --out DIR
+    python -m experiments.system_geometries    --out DIR
 
 Shared pieces, one concept a module:
 
