@@ -45,6 +45,7 @@ information of the delays alone.
 
 from __future__ import annotations
 
+import functools
 import itertools
 from typing import Tuple
 
@@ -226,6 +227,11 @@ def gauss_newton(residual_fn, weight: Array, p0: Array, n_iter: int = 12) -> Tup
     return p, c
 
 
+def _wrap_centred(x: Array, span) -> Array:
+    """x wrapped into [-span / 2, span / 2): a range (difference) known modulo ``span`` m."""
+    return jnp.mod(x + span / 2, span) - span / 2
+
+
 def _ranges(stations: Array, p: Array) -> Tuple[Array, Array]:
     """Ranges [L] (floored at 1 mm) and unit vectors [L, 2] from stations [L, 2] to p [2]."""
     diff = p[None, :] - stations
@@ -376,7 +382,7 @@ def tdoa_fix(stations: Array, delays: Array, delay_info: Array, *, period: float
         combos = jnp.zeros((1, L - 1), jnp.int32)
     else:
         span = SPEED_OF_LIGHT * period
-        dw = jnp.mod(d + span / 2, span) - span / 2
+        dw = _wrap_centred(d, span)
         alts = jnp.stack([dw, dw - jnp.sign(dw) * span])  # [2, L-1]
         combos = jnp.asarray(np.array(list(itertools.product((0, 1), repeat=L - 1))), jnp.int32)
     cols = jnp.arange(L - 1)
@@ -428,7 +434,7 @@ def toa_bearing_fix(stations: Array, array_angles: Array, delays: Array, delay_i
     axis = jnp.stack([jnp.cos(array_angles), jnp.sin(array_angles)], -1)
     rng_m = SPEED_OF_LIGHT * delays
     span = None if period is None else SPEED_OF_LIGHT * period
-    wrap = (lambda x: x) if span is None else (lambda x: jnp.mod(x + span / 2, span) - span / 2)
+    wrap = (lambda x: x) if span is None else functools.partial(_wrap_centred, span=span)
 
     def residual(p):
         r, e = _ranges(stations, p)
