@@ -1,6 +1,6 @@
 """The command line: ``dpdjax train|baselines|evaluate ...`` (console script ``dpdjax``).
 
-    python -m dpdjax.train --preset {smoke,paper,...} --seed N --out DIR [--resume] [--no-comm]
+    python -m dpdjax.train --preset {smoke,paper,...} --seed N --out DIR [--resume] [--no-comm] [--system S]
     python -m dpdjax.baselines --stations 3 --out DIR
     dpdjax evaluate --run DIR --out DIR
 
@@ -25,9 +25,11 @@ from dpdjax.cliutil import INT32_SEED, check_ranges, one_line_errors, parse_flag
 from dpdjax.config import PRESETS, HParams, TrainConfig, get_preset
 from dpdjax.evaluation import evaluate_run_dir
 from dpdjax.signals import exit_status, interruptible, signal_name
+from dpdjax.systems import SYSTEMS
 from dpdjax.training_run import Stopped, train_run
 
 PresetName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
+SystemName = Literal[SYSTEMS]  # type: ignore[valid-type]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +46,9 @@ class Args:
     """continue from the latest checkpoint in --out"""
     no_comm: bool = False
     """naive agents: the central station sends no message (the paper's ablation)"""
+    system: Optional[SystemName] = None
+    """location system (default: the preset's, "dpd"): "dpd" (known waveform and transmit time),
+    "dpd_unknown_t0" (unknown transmit time: TDOA-like DPD), "aoa" (bearings only)"""
     updates: Optional[int] = None
     """override the preset's number of updates (>= 1)"""
     progress: bool = True
@@ -63,6 +68,8 @@ def resume_command(args: Args) -> str:
              str(args.seed), "--out", args.out, "--resume"]
     if args.no_comm:
         words.append("--no-comm")
+    if args.system is not None:
+        words += ["--system", args.system]
     if args.updates is not None:
         words += ["--updates", str(args.updates)]
     if args.devices is not None:
@@ -87,6 +94,8 @@ def run(args: Args, *, config: TrainConfig | None = None, hparams: HParams | Non
     preset = get_preset(args.preset)
     config = preset.config if config is None else config
     config = dataclasses.replace(config, comm=not args.no_comm)
+    if args.system is not None:
+        config = dataclasses.replace(config, env=dataclasses.replace(config.env, system=args.system))
     if args.updates is not None:
         config = dataclasses.replace(config, n_updates=args.updates)
     return train_run(args.out, config, preset.hparams if hparams is None else hparams, preset=args.preset,

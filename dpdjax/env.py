@@ -17,8 +17,13 @@
   station also sees every station's features and the DPD estimate of the emitter from all
   signals: a whole-map grid search at reset, then warm-started Newton steps each step.
   Nothing in the observations is computed from the true emitter or the noise field.
+* Location systems (``EnvConfig.system``, docs/design.md section 4b): "dpd" (the paper's: known
+  waveform and transmit time), "dpd_unknown_t0" (a fresh unknown transmit time at every
+  interception; the central station estimates position and t0 jointly) and "aoa" (bearings
+  only: each station sees an unknown Gaussian waveform and keeps only its sample covariance).
+  The observations have the same fields in every system; the reward's bound is the system's.
 * Reward (eq. 27, scalarised): r_t = -log10(B_t / 1 m), B_t = sqrt(trace CRLB) of the geometry
-  after the move at the true emitter, capped at ``bound_cap``. The log makes a 10x better
+  after the move at the true emitter (the ``system``'s bound), capped at ``bound_cap``. The log makes a 10x better
   bound worth +1 wherever it happens, so early (far, tens of metres) and late (near, ~1 m)
   steps are equally well conditioned; it is monotone in the bound, so the optimal geometry is
   unchanged.
@@ -33,6 +38,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+import dpdjax.systems as systems
 from dpdjax.crlb import error_bound
 from dpdjax.estimator import DERIVATIVES, bearing_cosine, estimate_from_statistic, refine
 from dpdjax.fastmath import check_trig
@@ -68,6 +74,10 @@ class EnvConfig:
       reset_refine: Newton steps after the reset's grid search.
       materialize: compute the sampled statistic once, as the output of a loop
         (:func:`materialized`), so that XLA cannot recompute it inside each consumer.
+      system: the location system, one of :data:`dpdjax.systems.SYSTEMS`: "dpd" (default, the
+        paper's), "dpd_unknown_t0" or "aoa" (module docstring). ``trig`` and
+        ``tracker_derivatives`` select kernels of the dpd statistic and tracker; the other
+        systems' trackers use autodiff.
 
     ``EnvConfig().fast()`` is the same environment with the fast kernels
     (:data:`FAST_KERNELS`): the same model and observations to rounding, not the same bits.
@@ -86,6 +96,7 @@ class EnvConfig:
     tracker_derivatives: str = "autodiff"
     reset_refine: int = 6
     materialize: bool = False
+    system: str = "dpd"
 
     def __post_init__(self):
         def bad(field, msg):
@@ -113,6 +124,7 @@ class EnvConfig:
             bad("tracker_derivatives", f"must be one of {DERIVATIVES}, got {self.tracker_derivatives!r}")
         if not (isinstance(self.reset_refine, int) and self.reset_refine >= 0):
             bad("reset_refine", f"must be an integer >= 0, got {self.reset_refine!r}")
+        systems.check_system(self.system)
 
     def fast(self) -> "EnvConfig":
         """This configuration with the fast kernels (:data:`FAST_KERNELS`)."""
@@ -211,8 +223,21 @@ def agent_features(u: Array, known: Scenario, t: Array, *, t_max: int, half_exte
     K = known.n_snapshots
     sig_power = jnp.mean(jnp.abs(u) ** 2 - known.noise_var[:, None, None] / s_j[None, :, None], axis=(1, 2))
     snr = sig_power * jnp.mean(s_j) / K / known.noise_var
+    return station_features(known, t, snr, bearing_cosine(u, known), t_max=t_max, half_extent=half_extent)
+
+
+def aoa_agent_features(cov: Array, known: Scenario, t: Array, *, t_max: int, half_extent: float) -> Array:
+    """Per-station features of the aoa system from each station's own sample covariance
+    cov [L, M, M] (:func:`dpdjax.systems.aoa_measurements`).  [L, F]."""
+    snr, cos_hat = systems.aoa_measurements(cov, known.noise_var, known)
+    return station_features(known, t, snr, cos_hat, t_max=t_max, half_extent=half_extent)
+
+
+def station_features(known: Scenario, t: Array, snr: Array, cos_hat: Array, *, t_max: int,
+                     half_extent: float) -> Array:
+    """Assemble the per-station features (see :class:`Observation`) from each station's received
+    SNR estimate snr [L] (linear, per element per snapshot) and direction cosine cos_hat [L].  [L, F]."""
     snr_db = 10 * jnp.log10(jnp.maximum(snr, 1e-3))
-    cos_hat = bearing_cosine(u, known)
     L = known.stations.shape[0]
     ang = known.array_angles
     return jnp.concatenate([
@@ -239,6 +264,8 @@ class LocationEnv:
     def __init__(self, config: EnvConfig = EnvConfig()):
         self.config = config
         self._moves = action_displacements(config)
+        self._bound = (error_bound if config.system == "dpd"
+                       else lambda scenario: systems.error_bound(scenario, config.system))
 
     def default_params(self) -> EnvParams:
         return EnvParams(world=World.default())
@@ -265,26 +292,68 @@ class LocationEnv:
         """r = -log10(min(bound, cap) / 1 m)."""
         return -jnp.log10(jnp.minimum(bound, self.config.bound_cap))
 
+    def bound(self, truth: Scenario) -> Array:
+        """The error bound of the true scenario under the configured system, m.  []."""
+        return self._bound(truth)
+
     def sense(self, key: Array, world: World, truth: Scenario) -> Tuple[Array, Scenario]:
-        """Sample what the stations intercept in the true scenario (their DPD statistics
-        u [L, J, M]) and what they know (:func:`known_scenario`)."""
-        if self.config.materialize:
-            u, noise_hat = materialized(lambda: sample_statistic(key, truth, self.config.trig))
+        """Sample what the stations intercept in the true scenario and what they know
+        (:func:`known_scenario`, with each station's own noise estimate).
+
+        The data: "dpd", the DPD statistics u [L, J, M] (:func:`dpdjax.physics.sample_statistic`);
+        "dpd_unknown_t0", the same with a transmit time drawn uniformly over the delay period
+        1/df at every call (:func:`dpdjax.systems.apply_transmit_time`); "aoa", the sample
+        covariances [L, M, M] (:func:`dpdjax.systems.sample_covariance_aoa`), the noise from
+        their smallest eigenvalues."""
+        system, trig = self.config.system, self.config.trig
+        if system == "aoa":
+            def draw():
+                cov = systems.sample_covariance_aoa(key, truth)
+                return cov, systems.aoa_noise_estimate(cov)
+        elif system == "dpd_unknown_t0":
+            def draw():
+                k_u, k_t0 = jax.random.split(key)
+                u, noise_hat = sample_statistic(k_u, truth, trig)
+                period = 1.0 / (world.freqs[1] - world.freqs[0])
+                t0 = jax.random.uniform(k_t0, (), period.dtype, 0.0, period)
+                return systems.apply_transmit_time(u, world.freqs, t0), noise_hat
         else:
-            u, noise_hat = sample_statistic(key, truth, self.config.trig)
-        return u, known_scenario(world, truth.stations, noise_hat)
+            draw = lambda: sample_statistic(key, truth, trig)
+        data, noise_hat = materialized(draw) if self.config.materialize else draw()
+        return data, known_scenario(world, truth.stations, noise_hat)
+
+    def locate(self, data: Array, known: Scenario, world: World) -> Array:
+        """The central station's whole-map estimate of the emitter at reset (grid search at
+        ``reset_resolution``, then ``reset_refine`` Newton steps) with the system's estimator.  [2] m."""
+        h, c = world.half_extent, self.config
+        bounds = ((-h, h), (-h, h))
+        if c.system == "dpd_unknown_t0":
+            return systems.estimate_unknown_t0(data, known, bounds=bounds, resolution=c.reset_resolution,
+                                               n_refine=c.reset_refine)[0]
+        if c.system == "aoa":
+            return systems.estimate_aoa_from_covariance(data, known, bounds=bounds, resolution=c.reset_resolution,
+                                                        n_refine=c.reset_refine)
+        return estimate_from_statistic(data, known, bounds=bounds, resolution=c.reset_resolution,
+                                       n_refine=c.reset_refine, trig=c.trig, derivatives=c.tracker_derivatives)
 
     def track(self, u: Array, known: Scenario, estimate: Array, world: World) -> Array:
-        """The central station's warm-started DPD tracker: ``n_track`` Newton steps from the last
-        estimate [2] m (kept if the step fails)."""
-        h = world.half_extent
-        new = refine(u, known, estimate, radius=200.0, n_iter=self.config.n_track, bounds=((-h, h), (-h, h)),
-                     derivatives=self.config.tracker_derivatives, trig=self.config.trig)
+        """The central station's warm-started tracker: ``n_track`` Newton steps from the last
+        estimate [2] m with the system's likelihood (kept if the step fails)."""
+        h, c = world.half_extent, self.config
+        bounds = ((-h, h), (-h, h))
+        if c.system == "dpd_unknown_t0":
+            new = systems.track_unknown_t0(u, known, estimate, bounds=bounds, n_iter=c.n_track)
+        elif c.system == "aoa":
+            new = systems.track_aoa(u, known, estimate, bounds=bounds, n_iter=c.n_track)
+        else:
+            new = refine(u, known, estimate, radius=200.0, n_iter=c.n_track, bounds=bounds,
+                         derivatives=c.tracker_derivatives, trig=c.trig)
         return jnp.where(jnp.all(jnp.isfinite(new)), new, estimate)
 
     def observe(self, u: Array, known: Scenario, t: Array, estimate: Array, world: World) -> Observation:
-        """The agents' observations from the statistics, the step and the DPD estimate."""
-        feats = agent_features(u, known, t, t_max=self.config.t_max, half_extent=world.half_extent)
+        """The agents' observations from the intercepted data, the step and the central estimate."""
+        features = aoa_agent_features if self.config.system == "aoa" else agent_features
+        feats = features(u, known, t, t_max=self.config.t_max, half_extent=world.half_extent)
         central = jnp.concatenate([feats.ravel(), estimate / world.half_extent])
         return Observation(agents=feats, central=central)
 
@@ -295,12 +364,9 @@ class LocationEnv:
         stations = self.sample_starts(k_start, world)
         truth = world.scenario(stations)  # built once: signals and reward share it
         u, known = self.sense(k_sense, world, truth)
-        h = world.half_extent
-        estimate = estimate_from_statistic(u, known, bounds=((-h, h), (-h, h)),
-                                           resolution=self.config.reset_resolution, n_refine=self.config.reset_refine,
-                                           trig=self.config.trig, derivatives=self.config.tracker_derivatives)
+        estimate = self.locate(u, known, world)
         t = jnp.zeros((), jnp.int32)
-        state = EnvState(stations=stations, estimate=estimate, t=t, bound=error_bound(truth))
+        state = EnvState(stations=stations, estimate=estimate, t=t, bound=self.bound(truth))
         return self.observe(u, known, t, estimate, world), state
 
     def step(self, key: Array, state: EnvState, actions: Array, params: EnvParams
@@ -311,7 +377,7 @@ class LocationEnv:
         u, known = self.sense(key, world, truth)
         estimate = self.track(u, known, state.estimate, world)
         t = state.t + 1
-        bound = error_bound(truth)
+        bound = self.bound(truth)
         new_state = EnvState(stations=stations, estimate=estimate, t=t, bound=bound)
         obs = self.observe(u, known, t, estimate, world)
         done = t >= self.config.t_max

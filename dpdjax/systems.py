@@ -518,20 +518,65 @@ def aoa_log_likelihood(cov: Array, scenario: Scenario, points: Array) -> Array:
     return scenario.n_bins * scenario.n_snapshots * jnp.sum(h, -1)
 
 
-@functools.partial(jax.jit, static_argnames=("bounds", "resolution", "n_refine", "n_candidates"))
-def estimate_aoa_direct(z: Array, scenario: Scenario, *, bounds: Bounds, resolution: float = DEFAULT_RESOLUTION,
-                        n_refine: int = DEFAULT_N_REFINE, n_candidates: int = 4) -> Array:
-    """Direct (single-step) ML position of the aoa model from snapshots z [L, N, M].  -> [2] m.
+def sample_covariance_aoa(key: Array, scenario: Scenario) -> Array:
+    """Draw the aoa model's sample covariances Rhat_l = sum_n z_l(n) z_l(n)^H / N, N = J K, from
+    their exact law.  -> [L, M, M] complex.
 
-    1. :func:`aoa_log_likelihood` on a regular grid over ``bounds`` (spacing ``resolution``).
-    2. The ``n_candidates`` best 3x3 local maxima are each refined by trust-region Newton on
-       the negative log-likelihood (clipped to ``bounds``).
-    3. The refined candidate with the largest likelihood wins.
-
-    Never reads ``scenario.emitter`` or ``scenario.gains`` (the powers are concentrated out).
+    Equivalent in distribution to the sample covariance of :func:`synthesize_aoa`'s snapshots,
+    at O(L M^2) random numbers instead of O(L J K M): N Rhat_l is complex Wishart CW_M(N, R_l),
+    drawn by the Bartlett decomposition N Rhat_l = C_l A_l A_l^H C_l^H with R_l = C_l C_l^H
+    (Cholesky, :func:`aoa_covariance`) and A_l lower triangular, |A_l[i, i]|^2 ~ Gamma(N - i, 1)
+    (i = 0..M-1, real positive diagonal) and A_l[i, k] ~ CN(0, 1) below it. Needs N >= M.
     """
-    dtype = jnp.real(z).dtype
-    cov = jnp.einsum("lnm,lnk->lmk", z, jnp.conj(z)) / z.shape[1]
+    L, M = scenario.n_stations, scenario.n_elements
+    n = scenario.n_bins * scenario.n_snapshots
+    if n < M:
+        raise ValueError(f"n_snapshots: the aoa model needs n_bins * n_snapshots >= n_elements = {M}, got {n}")
+    r = aoa_covariance(scenario)
+    real = jnp.real(r).dtype
+    chol = jnp.linalg.cholesky(r)
+    k_diag, k_re, k_im = jax.random.split(key, 3)
+    shape = jnp.asarray(n - jnp.arange(M), real)
+    diag = jnp.sqrt(jax.random.gamma(k_diag, jnp.broadcast_to(shape, (L, M)), dtype=real))
+    below = jnp.tril(jnp.ones((M, M), bool), -1)
+    off = (rng.normal(k_re, (L, M, M), real) + 1j * rng.normal(k_im, (L, M, M), real)) / jnp.sqrt(2.0)
+    a = jnp.where(below, off, 0.0) + diag[:, :, None] * jnp.eye(M, dtype=real)
+    ca = jnp.einsum("lij,ljk->lik", chol, a.astype(chol.dtype))
+    return jnp.einsum("lik,ljk->lij", ca, jnp.conj(ca)) / n
+
+
+def aoa_noise_estimate(cov: Array) -> Array:
+    """Each station's noise power from its own sample covariance [L, M, M]: the mean of its
+    M - 1 smallest eigenvalues (the noise subspace of R_l = P a a^H + sigma^2 I).  -> [L].
+
+    Consistent as N grows; biased low at finite N (about 1/sqrt(N) relative for M = 2). Needs
+    M >= 2 (a single element cannot tell signal from noise without a waveform)."""
+    m = cov.shape[-1]
+    if m < 2:
+        raise ValueError("n_elements: the aoa system needs arrays of >= 2 elements")
+    return jnp.mean(jnp.linalg.eigvalsh(cov)[..., :m - 1], -1)
+
+
+def aoa_measurements(cov: Array, noise_hat: Array, scenario: Scenario) -> Tuple[Array, Array]:
+    """What each aoa station measures of itself from its sample covariance [L, M, M]: the
+    received SNR per element per snapshot (max(tr Rhat / M - sigma_hat^2, 0) / sigma_hat^2) and
+    the direction cosine (phase interferometry over adjacent elements, as
+    :func:`dpdjax.estimator.bearing_cosine`).  -> (snr [L], cos_theta [L])."""
+    m = cov.shape[-1]
+    power = jnp.real(jnp.trace(cov, axis1=-2, axis2=-1)) / m - noise_hat
+    snr = jnp.maximum(power, 0.0) / noise_hat
+    lag = jnp.sum(jnp.diagonal(cov, offset=-1, axis1=-2, axis2=-1), -1)  # sum_m Rhat[m+1, m]
+    d = element_offsets(2, scenario.carrier_hz)
+    cos_t = jnp.angle(lag) / (wavenumber(scenario.carrier_hz) * float(d[1] - d[0]))
+    return snr, jnp.clip(cos_t, -1.0, 1.0)
+
+
+@functools.partial(jax.jit, static_argnames=("bounds", "resolution", "n_refine", "n_candidates"))
+def estimate_aoa_from_covariance(cov: Array, scenario: Scenario, *, bounds: Bounds,
+                                 resolution: float = DEFAULT_RESOLUTION, n_refine: int = DEFAULT_N_REFINE,
+                                 n_candidates: int = 4) -> Array:
+    """:func:`estimate_aoa_direct` from the sample covariances [L, M, M] (its sufficient statistic).  -> [2] m."""
+    dtype = jnp.real(cov).dtype
     pts, shape = grid_points(bounds, resolution)
     pts = pts.astype(dtype)
     ll = aoa_log_likelihood(cov, scenario, pts)
@@ -544,8 +589,61 @@ def estimate_aoa_direct(z: Array, scenario: Scenario, *, bounds: Bounds, resolut
     return refined[jnp.argmin(jax.vmap(neg)(refined))]
 
 
+@functools.partial(jax.jit, static_argnames=("bounds", "resolution", "n_refine", "n_candidates"))
+def estimate_aoa_direct(z: Array, scenario: Scenario, *, bounds: Bounds, resolution: float = DEFAULT_RESOLUTION,
+                        n_refine: int = DEFAULT_N_REFINE, n_candidates: int = 4) -> Array:
+    """Direct (single-step) ML position of the aoa model from snapshots z [L, N, M].  -> [2] m.
+
+    1. :func:`aoa_log_likelihood` on a regular grid over ``bounds`` (spacing ``resolution``).
+    2. The ``n_candidates`` best 3x3 local maxima are each refined by trust-region Newton on
+       the negative log-likelihood (clipped to ``bounds``).
+    3. The refined candidate with the largest likelihood wins.
+
+    Never reads ``scenario.emitter`` or ``scenario.gains`` (the powers are concentrated out).
+    """
+    cov = jnp.einsum("lnm,lnk->lmk", z, jnp.conj(z)) / z.shape[1]
+    return estimate_aoa_from_covariance(cov, scenario, bounds=bounds, resolution=resolution, n_refine=n_refine,
+                                        n_candidates=n_candidates)
+
+
+# ---------------------------------------------------------------------------------------
+# WARM-STARTED TRACKERS (the environment's central station, one step at a time)
+# ---------------------------------------------------------------------------------------
+def track_unknown_t0(u: Array, scenario: Scenario, p0: Array, *, bounds: Bounds, n_iter: int,
+                     radius: float = 200.0) -> Array:
+    """Warm-started joint ML for unknown t0: from the last position p0 [2] m, the best t0 at p0 on
+    the full delay-table grid (:func:`profile_cost_unknown_t0`, stride 1), then ``n_iter``
+    trust-region Newton steps on -log C(p, t0) over (x, y, c t0).  -> [2] m.
+
+    The transmit time is re-estimated from scratch at every call, so it may differ from one
+    interception to the next. Never reads ``scenario.emitter`` or ``scenario.gains``."""
+    dtype = jnp.real(u).dtype
+    _, t0 = profile_cost_unknown_t0(u, scenario, p0[None], t0_stride=1)
+    neg_log = lambda th: -jnp.log(cost_unknown_t0(u, scenario, th[None, :2], th[None, 2] / SPEED_OF_LIGHT)[0]
+                                  + jnp.finfo(dtype).tiny)
+    big = jnp.asarray(jnp.finfo(dtype).max, dtype)
+    lo = jnp.array([bounds[0][0], bounds[1][0], -big], dtype)
+    hi = jnp.array([bounds[0][1], bounds[1][1], big], dtype)
+    theta0 = jnp.concatenate([p0, SPEED_OF_LIGHT * t0.astype(dtype)])
+    return _trust_newton(neg_log, theta0, radius, n_iter, lo, hi)[:2]
+
+
+def track_aoa(cov: Array, scenario: Scenario, p0: Array, *, bounds: Bounds, n_iter: int,
+              radius: float = 200.0) -> Array:
+    """Warm-started direct aoa ML: ``n_iter`` trust-region Newton steps on the negative
+    :func:`aoa_log_likelihood` from p0 [2] m, clipped to ``bounds``.  -> [2] m."""
+    dtype = p0.dtype
+    neg = lambda p: -aoa_log_likelihood(cov, scenario, p[None])[0]
+    lo = jnp.array([bounds[0][0], bounds[1][0]], dtype)
+    hi = jnp.array([bounds[0][1], bounds[1][1]], dtype)
+    return _trust_newton(neg, p0, radius, n_iter, lo, hi)
+
+
+
 __all__ = ["SYSTEMS", "check_system", "apply_transmit_time", "mean_signal_unknown_t0", "aoa_power", "steering",
            "aoa_covariance", "synthesize_aoa", "fisher_unknown_t0_joint", "fisher_unknown_t0", "fisher_aoa",
            "aoa_fisher_deterministic", "fisher_information", "crlb", "error_bound", "slepian_bangs",
            "slepian_bangs_aoa_deterministic", "cost_unknown_t0", "profile_cost_unknown_t0",
-           "estimate_unknown_t0", "aoa_log_likelihood", "estimate_aoa_direct"]
+           "estimate_unknown_t0", "aoa_log_likelihood", "estimate_aoa_direct",
+           "sample_covariance_aoa", "aoa_noise_estimate", "aoa_measurements", "estimate_aoa_from_covariance",
+           "track_unknown_t0", "track_aoa"]
