@@ -77,6 +77,18 @@ def resume_command(args: Args) -> str:
     return shlex.join(words)
 
 
+def train_config(args: Args, config: TrainConfig | None = None) -> TrainConfig:
+    """The TrainConfig the command trains: ``config`` (default: the preset's) with the flags
+    ``--no-comm``, ``--system`` and ``--updates`` applied."""
+    config = get_preset(args.preset).config if config is None else config
+    config = dataclasses.replace(config, comm=not args.no_comm)
+    if args.system is not None:
+        config = dataclasses.replace(config, env=dataclasses.replace(config.env, system=args.system))
+    if args.updates is not None:
+        config = dataclasses.replace(config, n_updates=args.updates)
+    return config
+
+
 def run(args: Args, *, config: TrainConfig | None = None, hparams: HParams | None = None, guard=None) -> dict:
     """Train into ``args.out`` and return the summary (also written to DIR/summary.json).
 
@@ -92,12 +104,7 @@ def run(args: Args, *, config: TrainConfig | None = None, hparams: HParams | Non
     if args.distributed:  # before anything touches a device
         jax.distributed.initialize()
     preset = get_preset(args.preset)
-    config = preset.config if config is None else config
-    config = dataclasses.replace(config, comm=not args.no_comm)
-    if args.system is not None:
-        config = dataclasses.replace(config, env=dataclasses.replace(config.env, system=args.system))
-    if args.updates is not None:
-        config = dataclasses.replace(config, n_updates=args.updates)
+    config = train_config(args, config)
     return train_run(args.out, config, preset.hparams if hparams is None else hparams, preset=args.preset,
                      seed=args.seed, resume=args.resume, progress=args.progress, n_devices=args.devices, guard=guard)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import List, NamedTuple, Optional, Sequence, Tuple
+from typing import Callable, List, NamedTuple, Optional, Sequence, Tuple
 
 import jax
 
@@ -34,9 +34,11 @@ class Setup(NamedTuple):
                             runs=Path(self.args.runs), cache=self.cache)
 
 
-def parse(description: str, argv=None, *, seeds: bool = False, seed: Optional[str] = None) -> Setup:
+def parse(description: str, argv=None, *, seeds: bool = False, seed: Optional[str] = None,
+          extra: Optional[Callable[[argparse.ArgumentParser], object]] = None) -> Setup:
     """Parse an experiment's command line: ``--preset``, ``--out``, ``--cache``, ``--runs``, and
-    ``--seeds`` (``seeds``) and / or ``--seed`` (``seed``: its help text); create the directories.
+    ``--seeds`` (``seeds``) and / or ``--seed`` (``seed``: its help text), plus what ``extra(parser)``
+    adds; create the directories.
     :attr:`Setup.seeds` is ``--seeds`` (or the preset's) where there is ``--seeds``, else
     ``(--seed,)``."""
     p = OneLineParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -49,6 +51,8 @@ def parse(description: str, argv=None, *, seeds: bool = False, seed: Optional[st
         p.add_argument("--seeds", type=ranged(int, *INT32_SEED), nargs="+", default=None, help="training seeds (default: the preset's)")
     if seed is not None:
         p.add_argument("--seed", type=ranged(int, *INT32_SEED), default=0, help=seed)
+    if extra is not None:
+        extra(p)
     args = p.parse_args(argv)
     preset = EXPERIMENT_PRESETS[args.preset]
     out = Path(args.out)
