@@ -102,7 +102,8 @@ def test_observations_use_nothing_of_the_emitter_or_noise_field():
     from dpdjax.estimator import estimate_from_statistic, refine
     h = world.half_extent
     p0 = estimate_from_statistic(u, known, bounds=((-h, h), (-h, h)), resolution=200.0)
-    assert np.all(np.isfinite(np.asarray(p0))) and np.all(np.isfinite(np.asarray(refine(u, known, p0, n_iter=1))))
+    p1 = jax.jit(lambda u, known, p0: refine(u, known, p0, n_iter=1))(u, known, p0)  # one program, not op by op
+    assert np.all(np.isfinite(np.asarray(p0))) and np.all(np.isfinite(np.asarray(p1)))
 
 
 def test_sampled_statistic_matches_synthesized_in_distribution(x64):

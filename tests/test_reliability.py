@@ -169,8 +169,15 @@ def test_hparams_are_recorded_and_guard_resume(reference, tmp_path):
     from dpdjax.config import PRESETS, HParams
     from dpdjax.errors import UsageError
     from dpdjax.runio import load_run
+    import dataclasses
+
+    from dpdjax.config import config_from_dict, hparams_from_dict
+    from dpdjax.runio import read_run_config
     _, runner, meta = load_run(reference)
     assert meta["hparams"] == PRESETS["test"].hparams and int(runner.update) == N_UPDATES
+    saved = read_run_config(reference)  # the preset's config with the --updates override, its HParams
+    assert config_from_dict(saved["train"]) == dataclasses.replace(PRESETS["test"].config, n_updates=N_UPDATES)
+    assert hparams_from_dict(saved["hparams"]) == PRESETS["test"].hparams
     out = str(tmp_path / "hp")
     shutil.copytree(reference, out)
     with pytest.raises(UsageError, match="hparams"):

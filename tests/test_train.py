@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from dpdjax.cli import train_main
-from dpdjax.config import PRESETS, HParams, TrainConfig, config_from_dict, config_to_dict, hparams_from_dict
+from dpdjax.config import PRESETS, HParams, TrainConfig, config_from_dict, config_to_dict
 from dpdjax.env import EnvConfig
-from dpdjax.runio import params_digest, read_run_config
+from dpdjax.runio import params_digest
 from dpdjax.train import SAMPLE, forward_sequence, init_runner, make_chunk, make_components, make_train, rollout
 
 TINY = TrainConfig(env=EnvConfig(t_max=5), n_envs=8, n_updates=2, n_epochs=1, n_minibatches=2, hidden=8,
@@ -125,17 +125,12 @@ def test_vice_stations_are_interchangeable_without_ids(vice_ids):
     assert same == (not vice_ids)
 
 
-def test_every_preset_round_trips_and_records_its_hparams(tmp_path):
-    """Each preset's config survives its JSON form, and a run records the preset's HParams:
-    what --resume compares and load_run returns is what the preset trains with."""
+def test_every_preset_round_trips_through_its_json_form():
+    """Each preset's config survives its JSON form (what --resume compares; that a run records
+    its preset's config and HParams: tests/test_reliability.py)."""
     for name, preset in PRESETS.items():
         d = json.loads(json.dumps(config_to_dict(preset.config)))
         assert config_from_dict(d) == preset.config, name
-    out = tmp_path / "rec"
-    assert train_main(["--preset", "test", "--out", str(out), "--no-progress", "--updates", "2"]) == 0
-    saved = read_run_config(str(out))
-    assert hparams_from_dict(saved["hparams"]) == PRESETS["test"].hparams
-    assert config_from_dict(saved["train"]) == dataclasses.replace(PRESETS["test"].config, n_updates=2)
     with pytest.raises(ValueError, match="unknown fields"):
         config_from_dict(dict(config_to_dict(PRESETS["test"].config), bogus=1))
 
