@@ -107,10 +107,10 @@ def test_float32_matches_float64_on_default_world():
         world64 = World.default()
         pts = jax.random.uniform(key, (64, 3, 2), minval=-5000.0, maxval=5000.0, dtype=jnp.float64)
         pts = world64.project(pts)
-        b64 = np.asarray(jax.vmap(lambda st: error_bound(world64.scenario(st)))(pts))
+        b64 = np.asarray(jax.jit(jax.vmap(lambda st: error_bound(world64.scenario(st))))(pts))
         stations64 = np.asarray(pts)
     world32 = World.default()
-    b32 = np.asarray(jax.vmap(lambda st: error_bound(world32.scenario(st)))(jnp.asarray(stations64, jnp.float32)))
+    b32 = np.asarray(jax.jit(jax.vmap(lambda st: error_bound(world32.scenario(st))))(jnp.asarray(stations64, jnp.float32)))
     assert b32.dtype == np.float32
     assert np.all(np.isfinite(b64))
     assert np.max(np.abs(b32 / b64 - 1)) <= 1e-3

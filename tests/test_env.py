@@ -49,7 +49,7 @@ def test_moves_stay_in_map_and_out_of_disc(rollout):
 
 def test_reward_is_scalarised_bound_of_the_state(rollout):
     env, params, (_, (states, rewards, _, info, _)) = rollout
-    direct = jax.vmap(jax.vmap(lambda st: error_bound(params.world.scenario(st))))(states.stations)
+    direct = jax.jit(jax.vmap(jax.vmap(lambda st: error_bound(params.world.scenario(st)))))(states.stations)
     np.testing.assert_allclose(info["bound"], direct, rtol=1e-5)
     np.testing.assert_allclose(states.bound, direct, rtol=1e-5)
     np.testing.assert_allclose(rewards, -np.log10(np.asarray(direct)), rtol=1e-5, atol=1e-6)
@@ -76,7 +76,7 @@ def test_same_key_same_episode():
 def test_starts_near_the_edge():
     env = LocationEnv(EnvConfig(n_stations=5))
     world = World.default()
-    st = jax.vmap(lambda k: env.sample_starts(k, world))(jax.random.split(jax.random.PRNGKey(0), 200))
+    st = jax.jit(jax.vmap(lambda k: env.sample_starts(k, world)))(jax.random.split(jax.random.PRNGKey(0), 200))
     dist_to_edge = world.half_extent - np.max(np.abs(np.asarray(st)), axis=-1)
     assert np.all(dist_to_edge <= env.config.start_band + 1e-3)
     assert np.all(dist_to_edge >= -1e-3)
@@ -86,23 +86,28 @@ def test_observations_use_nothing_of_the_emitter_or_noise_field():
     """Features are a function of (signal statistic, own noise estimate, own geometry) only:
     the knowledge scenario carries NaN for the emitter and gains, and the outputs stay finite.
     Changing the noise field or emitter changes observations only through the signals."""
-    world = World.default()
-    stations = jnp.array([[3000.0, 1000.0], [-2500.0, 2000.0], [100.0, -4000.0]])
-    u, nh = sample_statistic(jax.random.PRNGKey(0), world.scenario(stations))
-    known = known_scenario(world, stations, nh, unknown=jnp.nan)
-    assert np.all(np.isnan(np.asarray(known.emitter))) and np.all(np.isnan(np.asarray(known.gains)))
-    feats = agent_features(u, known, jnp.array(3), t_max=CFG.t_max, half_extent=world.half_extent)
-    assert np.all(np.isfinite(np.asarray(feats)))
-    # Same signal statistic, a different world (other emitter and noise field): same features.
-    other = World.random(jax.random.PRNGKey(9), random_emitter=True)
-    feats_other = agent_features(u, known_scenario(other, stations, nh, unknown=jnp.nan), jnp.array(3),
-                                 t_max=CFG.t_max, half_extent=other.half_extent)
-    np.testing.assert_allclose(feats, feats_other, rtol=1e-6)
-    # The DPD estimate of the central station uses the same knowledge: NaN-poisoned, still finite.
     from dpdjax.estimator import estimate_from_statistic, refine
+    world = World.default()
+    other = World.random(jax.random.PRNGKey(9), random_emitter=True)
+    stations = jnp.array([[3000.0, 1000.0], [-2500.0, 2000.0], [100.0, -4000.0]])
     h = world.half_extent
-    p0 = estimate_from_statistic(u, known, bounds=((-h, h), (-h, h)), resolution=200.0)
-    p1 = jax.jit(lambda u, known, p0: refine(u, known, p0, n_iter=1))(u, known, p0)  # one program, not op by op
+
+    @jax.jit  # one program (op-by-op dispatch would compile every operation on its own)
+    def views(world, other):
+        u, nh = sample_statistic(jax.random.PRNGKey(0), world.scenario(stations))
+        known = known_scenario(world, stations, nh, unknown=jnp.nan)
+        feats = agent_features(u, known, jnp.array(3), t_max=CFG.t_max, half_extent=world.half_extent)
+        # Same signal statistic, a different world (other emitter and noise field).
+        feats_other = agent_features(u, known_scenario(other, stations, nh, unknown=jnp.nan), jnp.array(3),
+                                     t_max=CFG.t_max, half_extent=other.half_extent)
+        # The DPD estimate of the central station uses the same knowledge: NaN-poisoned, still finite.
+        p0 = estimate_from_statistic(u, known, bounds=((-h, h), (-h, h)), resolution=200.0)
+        return known, feats, feats_other, p0, refine(u, known, p0, n_iter=1)
+
+    known, feats, feats_other, p0, p1 = views(world, other)
+    assert np.all(np.isnan(np.asarray(known.emitter))) and np.all(np.isnan(np.asarray(known.gains)))
+    assert np.all(np.isfinite(np.asarray(feats)))
+    np.testing.assert_allclose(feats, feats_other, rtol=1e-6)
     assert np.all(np.isfinite(np.asarray(p0))) and np.all(np.isfinite(np.asarray(p1)))
 
 
@@ -110,9 +115,9 @@ def test_sampled_statistic_matches_synthesized_in_distribution(x64):
     world = World.default()
     sc = world.scenario(jnp.array([[3000.0, 1000.0], [-2500.0, 2000.0]]))
     keys = jax.random.split(jax.random.PRNGKey(0), 4000)
-    u_syn = jax.vmap(lambda k: dpd_statistic(synthesize(k, sc), sc))(keys)
-    n_syn = jax.vmap(lambda k: noise_estimate(synthesize(k, sc), sc))(keys)
-    u_dir, n_dir = jax.vmap(lambda k: sample_statistic(k, sc))(keys)
+    u_syn = jax.jit(jax.vmap(lambda k: dpd_statistic(synthesize(k, sc), sc)))(keys)
+    n_syn = jax.jit(jax.vmap(lambda k: noise_estimate(synthesize(k, sc), sc)))(keys)
+    u_dir, n_dir = jax.jit(jax.vmap(lambda k: sample_statistic(k, sc)))(keys)
     np.testing.assert_allclose(u_syn.mean(0), u_dir.mean(0), atol=4 * float(jnp.sqrt(u_dir.var(0).max() / 4000)))
     np.testing.assert_allclose(u_syn.var(0), u_dir.var(0), rtol=0.12)
     np.testing.assert_allclose(n_syn.mean(0), n_dir.mean(0), rtol=0.01)
@@ -121,7 +126,7 @@ def test_sampled_statistic_matches_synthesized_in_distribution(x64):
 
 def test_vmap_over_worlds():
     env = LocationEnv(CFG)
-    worlds = jax.vmap(lambda k: World.random(k))(jax.random.split(jax.random.PRNGKey(0), 3))
+    worlds = jax.jit(jax.vmap(lambda k: World.random(k)))(jax.random.split(jax.random.PRNGKey(0), 3))
     obs, state = jax.jit(jax.vmap(env.reset, in_axes=(0, 0)))(jax.random.split(jax.random.PRNGKey(1), 3),
                                                               EnvParams(world=worlds))
     assert state.stations.shape == (3, 3, 2)

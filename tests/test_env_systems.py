@@ -40,7 +40,7 @@ def test_sampled_aoa_covariance_matches_synthesized_in_distribution(x64):
     np.testing.assert_allclose(c_dir.mean(0), systems.aoa_covariance(sc), atol=4 * float(jnp.sqrt(c_dir.var(0).max() / 4000)))
     np.testing.assert_allclose(c_syn.mean(0), c_dir.mean(0), atol=4 * float(jnp.sqrt(c_dir.var(0).max() / 2000)))
     np.testing.assert_allclose(c_syn.var(0), c_dir.var(0), rtol=0.12)
-    n_syn, n_dir = (np.asarray(jax.vmap(systems.aoa_noise_estimate)(c)) for c in (c_syn, c_dir))
+    n_syn, n_dir = (np.asarray(jax.jit(jax.vmap(systems.aoa_noise_estimate))(c)) for c in (c_syn, c_dir))
     for l in range(sc.n_stations):
         assert stats.ks_2samp(n_syn[:, l], n_dir[:, l]).pvalue > 1e-3
     # The noise estimate is close to the truth: within 10% at N = 256 snapshots.

@@ -74,7 +74,7 @@ def test_vmapped_estimates_match_loop():
     sc = make_scenario(stations=jnp.array([[2000.0, 0.0], [0.0, 2500.0], [-1800.0, -1800.0]]),
                        emitter=jnp.array([300.0, 200.0]))
     keys = jax.random.split(jax.random.PRNGKey(5), 4)
-    zs = jax.vmap(lambda k: synthesize(k, sc))(keys)
+    zs = jax.jit(jax.vmap(lambda k: synthesize(k, sc)))(keys)
     est = jax.jit(lambda z: estimate(z, sc, bounds=MAP))
     batched = jax.vmap(est)(zs)
     looped = jnp.stack([est(z) for z in zs])

@@ -51,34 +51,38 @@ def random_multi_scene(key, H, *, L=None, M=None, J=None, K=None, rho=0.5, span=
 # H = 1 IS THE SINGLE-EMITTER API
 # ---------------------------------------------------------------------------------------
 def test_single_emitter_path_matches_scenario_api(x64):
-    fim_both = jax.jit(lambda sc, ms: (fisher_information(sc), fisher_information_multi(ms),
-                                       crlb_fim(sc), crlb_fim_multi(ms), error_bound(sc), error_bounds_multi(ms),
-                                       decoupled_fisher_information(ms)))
-    for seed in range(3):  # one shape (one compile); random geometry, waveform, gains, noise, bin offset
-        sc = random_scene(jax.random.PRNGKey(40 + seed), L=3, M=3, J=8, K=4, freq_offset=3e5 * seed)
-        ms = MultiScenario.from_scenario(sc)
-        key = jax.random.PRNGKey(seed)
-        np.testing.assert_allclose(mean_signal_multi(ms), mean_signal(sc), rtol=0, atol=1e-12)
+    @jax.jit  # one program per shape (op by op, every operation would compile on its own)
+    def both_paths(sc, ms, key):
         z, z_m = synthesize(key, sc), synthesize_multi(key, ms)
-        np.testing.assert_allclose(z_m, z, rtol=0, atol=1e-12)  # same random draws
-        np.testing.assert_allclose(dpd_statistic_multi(z, ms)[0], dpd_statistic(z, sc), rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose(noise_estimate_multi(z, ms), noise_estimate(z, sc), rtol=1e-12)
         u, s2 = sample_statistic(key, sc)
         u_m, s2_m = sample_statistic_multi(key, ms)
-        np.testing.assert_allclose(u_m[0], u, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(u))))
-        np.testing.assert_allclose(s2_m, s2, rtol=1e-12)
-        np.testing.assert_allclose(effective_energy(ms.waveforms)[0], jnp.sum(jnp.abs(sc.waveform) ** 2, -1),
-                                   rtol=1e-12)
-        f, f_m, c, c_m, b, b_m, f_dec = fim_both(sc, ms)
-        assert rel(f_m, f) <= 1e-12 and rel(f_dec[0], f) <= 1e-12
-        assert rel(c_m, c) <= 1e-9  # two autodiff routes, inverted
-        np.testing.assert_allclose(b_m, [b], rtol=1e-12)
-        # The joint cost is eq. 14 / (M S) for H = 1.
         pts = sc.emitter + jnp.array([[0.0, 0.0], [37.0, -12.0], [-400.0, 250.0]])
-        c14 = cost_from_statistic(u, sc, pts)
-        total = float(jnp.sum(jnp.abs(sc.waveform) ** 2))
-        cj = jnp.stack([joint_cost_from_statistic(u_m, ms, p[None]) for p in pts])
-        np.testing.assert_allclose(cj * sc.n_elements * total, c14, rtol=1e-10)
+        return dict(
+            mean=(mean_signal_multi(ms), mean_signal(sc)), z=(z_m, z),
+            dpd=(dpd_statistic_multi(z, ms)[0], dpd_statistic(z, sc)), noise=(noise_estimate_multi(z, ms),
+                                                                             noise_estimate(z, sc)),
+            u=(u_m[0], u), s2=(s2_m, s2), energy=(effective_energy(ms.waveforms)[0], jnp.sum(jnp.abs(sc.waveform) ** 2, -1)),
+            fim=(fisher_information_multi(ms), fisher_information(sc), decoupled_fisher_information(ms)[0]),
+            crlb=(crlb_fim_multi(ms), crlb_fim(sc)), bound=(error_bounds_multi(ms), error_bound(sc)[None]),
+            # The joint cost is eq. 14 / (M S) for H = 1.
+            cost=(jnp.stack([joint_cost_from_statistic(u_m, ms, p[None]) for p in pts])
+                  * sc.n_elements * jnp.sum(jnp.abs(sc.waveform) ** 2), cost_from_statistic(u, sc, pts)))
+
+    for seed in range(3):  # one shape (one compile); random geometry, waveform, gains, noise, bin offset
+        sc = random_scene(jax.random.PRNGKey(40 + seed), L=3, M=3, J=8, K=4, freq_offset=3e5 * seed)
+        r = both_paths(sc, MultiScenario.from_scenario(sc), jax.random.PRNGKey(seed))
+        np.testing.assert_allclose(*r["mean"], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(*r["z"], rtol=0, atol=1e-12)  # same random draws
+        np.testing.assert_allclose(*r["dpd"], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(*r["noise"], rtol=1e-12)
+        np.testing.assert_allclose(*r["u"], rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(r["u"][1]))))
+        np.testing.assert_allclose(*r["s2"], rtol=1e-12)
+        np.testing.assert_allclose(*r["energy"], rtol=1e-12)
+        f_m, f, f_dec = r["fim"]
+        assert rel(f_m, f) <= 1e-12 and rel(f_dec, f) <= 1e-12
+        assert rel(*r["crlb"]) <= 1e-9  # two autodiff routes, inverted
+        np.testing.assert_allclose(*r["bound"], rtol=1e-12)
+        np.testing.assert_allclose(*r["cost"], rtol=1e-10)
     # The estimator: per-emitter eq. 14 is the single-emitter estimate; the joint refinement
     # of H = 1 maximises the same cost, so it stays at its optimum.
     sc = random_scene(jax.random.PRNGKey(7), L=3, M=2, J=32, K=8, span=3000.0)
@@ -141,9 +145,9 @@ def test_sampled_statistic_matches_synthesized_in_distribution(x64):
     ms = random_multi_scene(jax.random.PRNGKey(60), 2, L=2, M=2, J=4, K=5, rho=0.5)
     keys = jax.random.split(jax.random.PRNGKey(0), n)
     z_of = lambda k: synthesize_multi(k, ms)
-    u_syn = jax.vmap(lambda k: dpd_statistic_multi(z_of(k), ms))(keys)  # [n, H, L, J, M]
-    n_syn = jax.vmap(lambda k: noise_estimate_multi(z_of(k), ms))(keys)
-    u_dir, n_dir = jax.vmap(lambda k: sample_statistic_multi(k, ms))(keys)
+    u_syn = jax.jit(jax.vmap(lambda k: dpd_statistic_multi(z_of(k), ms)))(keys)  # [n, H, L, J, M]
+    n_syn = jax.jit(jax.vmap(lambda k: noise_estimate_multi(z_of(k), ms)))(keys)
+    u_dir, n_dir = jax.jit(jax.vmap(lambda k: sample_statistic_multi(k, ms)))(keys)
     mean = multi_statistic_mean(ms)
     theory = ms.noise_var[:, None, None, None] * jnp.linalg.inv(waveform_gram(ms.waveforms))[None]  # [L, J, H, H]
 
@@ -304,7 +308,7 @@ def test_noise_free_pair_is_found_anywhere_on_the_map(x64):
     The estimator sees NaN in place of the true positions and gains."""
     scenes = [_pair_scene(k, 4) for k in jax.random.split(jax.random.PRNGKey(0), 10)]
     batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *scenes)
-    z = jax.vmap(mean_signal_multi)(batch)
+    z = jax.jit(jax.vmap(mean_signal_multi))(batch)
     blind = batch.replace(emitters=jnp.full_like(batch.emitters, jnp.nan), gains=jnp.full_like(batch.gains, jnp.nan))
     p = jax.jit(jax.vmap(lambda z, ms: estimate_multi(z, ms, bounds=MAP)))(z, blind)
     err = np.linalg.norm(np.asarray(p - batch.emitters), axis=-1)

@@ -27,7 +27,7 @@ def test_steering_convention_broadside_and_endfire(x64):
 def test_synthesized_noise_has_the_model_statistics(x64):
     sc = make_scenario(stations=jnp.array([[1000.0, 0.0], [0.0, 1000.0]]), emitter=jnp.zeros(2),
                        noise_var=jnp.array([0.5, 2.0]))
-    zs = jax.vmap(lambda k: synthesize(k, sc))(jax.random.split(jax.random.PRNGKey(0), 64))
+    zs = jax.jit(jax.vmap(lambda k: synthesize(k, sc)))(jax.random.split(jax.random.PRNGKey(0), 64))
     n = zs - mean_signal(sc)
     var = np.mean(np.abs(n) ** 2, axis=(0, 2, 3, 4))
     np.testing.assert_allclose(var, [0.5, 2.0], rtol=0.05)
@@ -61,10 +61,10 @@ def test_default_regions_cut_the_ring_outside_the_forbidden_disc():
 
 
 def test_random_worlds_vmap_and_differ():
-    worlds = jax.vmap(lambda k: World.random(k))(jax.random.split(jax.random.PRNGKey(0), 8))
+    worlds = jax.jit(jax.vmap(lambda k: World.random(k)))(jax.random.split(jax.random.PRNGKey(0), 8))
     assert worlds.region_centres.shape == (8, 8, 2)
     pts = jnp.array([[1500.0, 0.0], [0.0, -2000.0]])
-    f = jax.vmap(lambda w: w.noise_db(pts))(worlds)
+    f = jax.jit(jax.vmap(lambda w: w.noise_db(pts)))(worlds)
     assert f.shape == (8, 2)
     assert np.std(np.asarray(f)) > 0.1
     r = np.linalg.norm(np.asarray(worlds.region_centres), axis=-1)
