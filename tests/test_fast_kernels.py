@@ -79,8 +79,8 @@ def test_refine_closed_form_and_polynomial_trig_track_like_the_reference():
     env = LocationEnv(EnvConfig())
     h = world.half_extent
     keys = jax.random.split(jax.random.PRNGKey(3), 64)
-    st = jax.vmap(env.sample_starts, in_axes=(0, None))(keys, world)
-    u, known = jax.vmap(lambda k, s: env.sense(k, world, world.scenario(s)))(keys, st)
+    st = jax.jit(jax.vmap(env.sample_starts, in_axes=(0, None)))(keys, world)
+    u, known = jax.jit(jax.vmap(lambda k, s: env.sense(k, world, world.scenario(s))))(keys, st)
     p0 = jnp.tile(jnp.array([150.0, -120.0]), (64, 1))
     run = lambda **kw: jax.jit(jax.vmap(lambda u, k, p: refine(u, k, p, radius=200.0, n_iter=3,
                                                                 bounds=((-h, h), (-h, h)), **kw)))(u, known, p0)
@@ -119,7 +119,6 @@ def test_fast_environment_follows_the_reference_on_the_same_keys():
     def episode(config):
         env = LocationEnv(config)
         params = env.default_params()
-        obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), n), params)
 
         def body(state, k):
             ka, ks = jax.random.split(k)
@@ -127,7 +126,12 @@ def test_fast_environment_follows_the_reference_on_the_same_keys():
             obs, state, r, done, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(jax.random.split(ks, n), state, a,
                                                                                   params)
             return state, (r, obs.agents, obs.central, state.estimate)
-        return jax.jit(lambda s: jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(1), config.t_max))[1])(state)
+
+        @jax.jit  # reset and steps in one program
+        def run():
+            obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), n), params)
+            return jax.lax.scan(body, state, jax.random.split(jax.random.PRNGKey(1), config.t_max))[1]
+        return run()
 
     r0, a0, c0, e0 = episode(cfg)
     r1, a1, c1, e1 = episode(fast)
