@@ -48,13 +48,14 @@ def random_scene(key, *, L=None, M=None, J=None, K=None, span=4000.0, freq_offse
                          noise_var=noise, n_elements=M)
 
 
-# The longest files first (their cold-cache durations, 2 workers, 2026-12-17): pytest-xdist
+# The longest files first (their cold-cache durations, 2 workers, 2026-12-17, session 8): pytest-xdist
 # (--dist loadfile) hands out whole files in collection order, so a long file collected last
 # would leave the other workers idle at the end.
-LONGEST_FIRST = ("test_train.py", "test_experiments.py", "test_reliability.py", "test_multi_emitter.py",
-                 "test_env.py", "test_fast_kernels.py", "test_notebooks.py", "test_sharding.py",
-                 "test_properties.py", "test_systems.py", "test_benchmarks.py", "test_baselines.py",
-                 "test_integrations.py", "test_estimator.py", "test_crlb.py")
+LONGEST_FIRST = ("test_train.py", "test_reliability.py", "test_experiments.py", "test_multi_emitter.py",
+                 "test_env.py", "test_fast_kernels.py", "test_notebooks.py", "test_system_training.py",
+                 "test_env_systems.py", "test_systems.py", "test_integrations.py", "test_sharding.py",
+                 "test_benchmarks.py", "test_dpd_vs_two_step.py", "test_properties.py", "test_estimator.py",
+                 "test_baselines.py", "test_crlb.py")
 
 
 def pytest_collection_modifyitems(session, config, items):
