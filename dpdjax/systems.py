@@ -58,6 +58,11 @@ N sum_l tr(R_l^-1 dR_l R_l^-1 dR_l) over (x, y, P_1..P_L), then the Schur comple
 Estimator for unknown t0 (:func:`estimate_unknown_t0`): joint ML over (p, t0), see
 :func:`cost_unknown_t0`. Direct estimator for aoa (:func:`estimate_aoa_direct`): ML over p of the
 product of the per-station laws, the powers concentrated out (:func:`aoa_log_likelihood`).
+
+For the environment (``EnvConfig.system``, docs/design.md section 6): the aoa sample covariance
+drawn from its exact Wishart law (:func:`sample_covariance_aoa`), each station's own noise and
+measurements from it (:func:`aoa_noise_estimate`, :func:`aoa_measurements`), and the central
+station's warm-started trackers (:func:`track_unknown_t0`, :func:`track_aoa`).
 """
 
 from __future__ import annotations

@@ -110,7 +110,7 @@ def table(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def figure(path: Path, trajectories: Dict[str, np.ndarray], t_max: int) -> None:
+def figure(path: Path, trajectories: Dict[str, np.ndarray], t_max: int, seed: int) -> None:
     world = World.default()
     fig = new_figure(figsize=(5.2 * len(trajectories), 5))
     axes = np.atleast_1d(fig.subplots(1, len(trajectories)))
@@ -118,7 +118,7 @@ def figure(path: Path, trajectories: Dict[str, np.ndarray], t_max: int) -> None:
         plot_map(ax, world, trajectories={f"episode {i}": st[:, i] for i in range(st.shape[1])},
                  title=f"trained and scored in {system}")
         ax.get_legend().remove()
-    fig.suptitle(f"Greedy trajectories (seed 0, {t_max} steps) of agents trained for each system")
+    fig.suptitle(f"Greedy trajectories (seed {seed}, {t_max} steps) of agents trained for each system")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
@@ -165,7 +165,7 @@ def main(argv=None) -> dict:
                   scores=scores,
                   random_bound_m=random_bound, oracle_bound_m=oracle, oracle_starts=ORACLE_STARTS, welch=tests,
                   runs={s: [str(r.directory) for r in policies[s]] for s in systems})
-    figure(setup.out / "system_training.png", trajectories, config0.env.t_max)
+    figure(setup.out / "system_training.png", trajectories, config0.env.t_max, seeds[0])
     return write_results(setup.out, "system_training", result, table(result), time.perf_counter() - t_start)
 
 
