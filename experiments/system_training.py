@@ -20,7 +20,7 @@ evaluation episodes of the bound capped at the environment's ``bound_cap``, as t
 it: a geometry whose bearings are all parallel has an infinite aoa bound; then mean over seeds
 with its standard error; seeds are the unit), the fraction of episodes ending at the cap, and
 its ratio to the evaluated system's oracle (``optimize_geometry`` on the true map with that
-system's bound); per evaluated system, the random policy and Welch's test of the policy trained
+system's bound, the preset's baseline budget: 64 starts x 400 steps for paper); per evaluated system, the random policy and Welch's test of the policy trained
 for that system against each other policy. Writes DIR/system_training.{json,md,png} (the figure:
 the first seed's greedy trajectories of 8 episodes per trained system, in its own system).
 """
@@ -48,7 +48,6 @@ from experiments.stats import mean_se, welch
 
 RUN_NAMES = {"dpd": "comm", "dpd_unknown_t0": "unknown_t0", "aoa": "aoa"}
 """Run directory name of each system's agents: ``{preset}_{name}_s{seed}`` (dpd: the paper runs)."""
-ORACLE_STARTS = 64
 ORACLE_SEED = 0
 
 
@@ -68,11 +67,11 @@ def in_system(config, system: str):
     return dataclasses.replace(config, env=dataclasses.replace(config.env, system=system))
 
 
-def oracle_bound(system: str, n_stations: int) -> float:
+def oracle_bound(system: str, n_stations: int, n_starts: int, steps: int) -> float:
     """The best geometry's bound on the default map for ``system``: projected Adam from
-    :data:`ORACLE_STARTS` random feasible starts on the true map."""
+    ``n_starts`` random feasible starts on the true map, ``steps`` steps."""
     res = optimize_geometry(World.default(), jax.random.PRNGKey(ORACLE_SEED), n_stations=n_stations,
-                            n_starts=ORACLE_STARTS, system=system)
+                            n_starts=n_starts, steps=steps, system=system)
     return float(res.bound)
 
 
@@ -154,7 +153,8 @@ def main(argv=None) -> dict:
                 if tr == ev and i == 0:
                     trajectories[tr] = np.asarray(greedy.stations)[:, :8]
     config0 = policies[systems[0]][0].config
-    oracle = {ev: oracle_bound(ev, config0.env.n_stations) for ev in systems}
+    budget = preset.static
+    oracle = {ev: oracle_bound(ev, config0.env.n_stations, budget.n_starts, budget.steps) for ev in systems}
     scores = {tr: {ev: dict(mean_se(per_seed[tr][ev]), per_seed=per_seed[tr][ev],
                             fraction_at_cap=float(np.mean(at_cap[tr][ev])),
                             ratio_to_oracle=float(np.mean(per_seed[tr][ev]) / oracle[ev])) for ev in systems}
@@ -163,7 +163,8 @@ def main(argv=None) -> dict:
     result = dict(meta(preset, experiment="system_training"), systems=systems, seeds=list(seeds),
                   t_max=config0.env.t_max, eval_episodes=config0.eval_episodes, bound_cap_m=config0.env.bound_cap,
                   scores=scores,
-                  random_bound_m=random_bound, oracle_bound_m=oracle, oracle_starts=ORACLE_STARTS, welch=tests,
+                  random_bound_m=random_bound, oracle_bound_m=oracle, oracle_starts=budget.n_starts,
+                  oracle_steps=budget.steps, welch=tests,
                   runs={s: [str(r.directory) for r in policies[s]] for s in systems})
     figure(setup.out / "system_training.png", trajectories, config0.env.t_max, seeds[0])
     return write_results(setup.out, "system_training", result, table(result), time.perf_counter() - t_start)
