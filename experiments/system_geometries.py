@@ -37,7 +37,7 @@ from dpdjax.cliutil import OneLineParser, run_command
 from dpdjax.crlb import waveform_constants
 from dpdjax.physics import SPEED_OF_LIGHT, World, element_offsets, wavenumber
 from dpdjax.plotting import new_figure
-from dpdjax.runio import atomic_write_json, atomic_write_text
+from experiments.cli import write_results
 
 NAME = "system_geometries"
 N_STATIONS = (3, 4)
@@ -137,11 +137,7 @@ def main(argv=None) -> dict:
                   wall_s=time.perf_counter() - t0)
     md = markdown(rows, terms)
     plot(out / f"{NAME}.png", world, rows)
-    atomic_write_text(out / f"{NAME}.md", md)
-    atomic_write_json(out / f"{NAME}.json", result)
-    print(md)
-    print(f"wrote {out / (NAME + '.json')}, {NAME}.md and {NAME}.png ({result['wall_s']:.1f} s)")
-    return result
+    return write_results(out, NAME, result, md, result["wall_s"])
 
 
 if __name__ == "__main__":
