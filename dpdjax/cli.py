@@ -145,22 +145,32 @@ class EvaluateArgs:
     """the checkpoint (update count) to evaluate (default: the latest readable one; >= 1)"""
     episodes: Optional[int] = None
     """evaluation episodes (default: the run's eval_episodes; >= 1)"""
+    map: Optional[str] = None
+    """a map file (.json bumps or .npz noise grid, dpdjax.maps) to evaluate on (default: the run's held-out maps)"""
+    no_baselines: bool = False
+    """skip the oracle and the baselines (faster; evaluation.json then has no oracle_bound_m / baselines)"""
 
 
 EVALUATE_RANGES = {"step": (1, None), "episodes": (1, None)}
 
 
 def evaluate_main(argv=None) -> int:
-    """``dpdjax evaluate``: writes OUT/evaluation.json (fields final_bound_m, random_bound_m,
-    initial_bound_m, ..., n_episodes) and OUT/evaluation.png (map, trajectories)."""
+    """``dpdjax evaluate`` / ``python -m dpdjax.evaluate``: writes OUT/evaluation.json (fields
+    final_bound_m, random_bound_m, initial_bound_m, ..., n_episodes; and, unless
+    ``--no-baselines``, oracle_bound_m, ratio_to_oracle, baselines) and OUT/evaluation.png
+    (map, trajectories, the oracle's geometry)."""
     args, status = parse_flags(EvaluateArgs, argv)
     if args is None:
         return status
     with interruptible(), one_line_errors() as status:
         check_ranges(args, EVALUATE_RANGES)
-        result = evaluate_run_dir(args.run, args.out, step=args.step, episodes=args.episodes)
+        result = evaluate_run_dir(args.run, args.out, step=args.step, episodes=args.episodes, map_path=args.map,
+                                  baselines=not args.no_baselines)
+        oracle = (f", oracle {result['oracle_bound_m']:.3f} m, ratio to the oracle {result['ratio_to_oracle']:.3f}"
+                  if "oracle_bound_m" in result else "")
         print(f"final bound {result['final_bound_m']:.3f} m over {result['n_episodes']} episodes "
-              f"(random policy {result['random_bound_m']:.3f} m); wrote {args.out}/evaluation.json, evaluation.png")
+              f"(random policy {result['random_bound_m']:.3f} m{oracle}); "
+              f"wrote {args.out}/evaluation.json, evaluation.png")
         return 0
     return status.code
 

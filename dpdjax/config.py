@@ -70,6 +70,8 @@ class TrainConfig:
       random_emitter: with ``random_worlds``, the emitter is uniform in the central half of
         each map (only the central station's DPD estimate reveals it).
       n_regions: low-SNR bumps per random map.
+      ring_regions: of those, how many are centred on the ring of best free-space positions
+        (``World.random``'s ``ring_regions``: they cut it, as the default map's clusters do).
       advantage: "eq25", the paper's A_i = Q_i(a_i) - E_pi Q_i; "eq25_lambda" (default), eq. 25
         plus the TD(lambda) correction (return - Q_tot); or "gae", the TD(lambda) return minus
         E_pi Q_tot, shared by all stations.
@@ -104,6 +106,7 @@ class TrainConfig:
     random_worlds: bool = False
     random_emitter: bool = False
     n_regions: int = 8
+    ring_regions: int = 0
     advantage: str = "eq25_lambda"
     shaping: str = "exact"
     vice_ids: bool = True
@@ -133,12 +136,22 @@ class TrainConfig:
             bad("shaping", f"must be one of {SHAPINGS}, got {self.shaping!r}")
         if self.random_emitter and not self.random_worlds:
             bad("random_emitter", "needs random_worlds=True")
+        if not (isinstance(self.ring_regions, int) and not isinstance(self.ring_regions, bool)
+                and 0 <= self.ring_regions <= self.n_regions):
+            bad("ring_regions", f"must be an integer in [0, n_regions = {self.n_regions}], got {self.ring_regions!r}")
+        if self.ring_regions and not self.random_worlds:
+            bad("ring_regions", "needs random_worlds=True")
         if not isinstance(self.env, EnvConfig):
             bad("env", f"must be an EnvConfig, got {type(self.env).__name__}")
 
     @property
     def env_steps_per_update(self) -> int:
         return self.n_envs * self.env.t_max
+
+    @property
+    def map_kwargs(self) -> dict:
+        """The map distribution of ``random_worlds``: ``World.random``'s keyword arguments."""
+        return dict(n_regions=self.n_regions, random_emitter=self.random_emitter, ring_regions=self.ring_regions)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,6 +205,28 @@ PRESETS: Dict[str, Preset] = {p.name: p for p in (
     Preset("paper_random", dataclasses.replace(_paper_config(), random_worlds=True, random_emitter=True),
            _PAPER_HPARAMS, description="the paper's scenario on random maps with a random emitter"),
 )}
+
+
+def _general_config(n_stations: int) -> TrainConfig:
+    # The generalist: the paper's stations and moves on a distribution of maps (random low-SNR
+    # regions, three of them cutting the ring of best positions, and a random emitter in the
+    # central half of the map), scored on held-out maps. The central station broadcasts its DPD
+    # estimate (EnvConfig.share_estimate), the information the sense-and-search baseline
+    # (dpdjax.baselines.adaptive) has too; the environment runs its fast kernels.
+    base = _paper_config()
+    env = dataclasses.replace(base.env, n_stations=n_stations, share_estimate=True).fast()
+    return dataclasses.replace(base, env=env, random_worlds=True, random_emitter=True, ring_regions=3,
+                               n_updates=400)
+
+
+GENERAL_PRESETS = {3: "general", 4: "general_l4", 5: "general_l5"}  # station count -> preset
+PRESETS.update({name: Preset(name, _general_config(L), _PAPER_HPARAMS,
+                             description=f"{L} stations on maps never seen: random regions and emitter")
+                for L, name in GENERAL_PRESETS.items()})
+PRESETS["general_quick"] = Preset(
+    "general_quick", dataclasses.replace(PRESETS["quick"].config, env=dataclasses.replace(
+        PRESETS["quick"].config.env, share_estimate=True).fast(), random_worlds=True, random_emitter=True,
+        ring_regions=3), description="the generalization experiment's quick preset: a tiny configuration for tests")
 
 
 def get_preset(name: str) -> Preset:

@@ -47,6 +47,7 @@ from dpdjax.physics import Scenario, World, sample_statistic
 Array = jax.Array
 
 N_AGENT_FEATURES = 7
+N_SHARED_FEATURES = 2  # (estimate - station) / h with ``share_estimate``
 # The environment's fast path: polynomial phase factors and the closed-form Newton step
 # (benchmarks/breakdown.py times each against the reference; tests/test_fast_kernels.py compares).
 FAST_KERNELS = dict(trig="polynomial", tracker_derivatives="closed_form", materialize=True)
@@ -78,6 +79,10 @@ class EnvConfig:
         paper's), "dpd_unknown_t0" or "aoa" (module docstring). ``trig`` and
         ``tracker_derivatives`` select kernels of the dpd statistic and tracker; the other
         systems' trackers use autodiff.
+      share_estimate: every station's features end with the central station's current DPD
+        estimate relative to the station, (estimate - station) / h (two more features): the
+        central station broadcasts its estimate (the generalist presets, where the emitter is
+        unknown). False (default): only the central station sees the estimate (the paper).
 
     ``EnvConfig().fast()`` is the same environment with the fast kernels
     (:data:`FAST_KERNELS`): the same model and observations to rounding, not the same bits.
@@ -97,6 +102,7 @@ class EnvConfig:
     reset_refine: int = 6
     materialize: bool = False
     system: str = "dpd"
+    share_estimate: bool = False
 
     def __post_init__(self):
         def bad(field, msg):
@@ -125,6 +131,8 @@ class EnvConfig:
         if not (isinstance(self.reset_refine, int) and self.reset_refine >= 0):
             bad("reset_refine", f"must be an integer >= 0, got {self.reset_refine!r}")
         systems.check_system(self.system)
+        if not isinstance(self.share_estimate, bool):
+            bad("share_estimate", f"must be True or False, got {self.share_estimate!r}")
 
     def fast(self) -> "EnvConfig":
         """This configuration with the fast kernels (:data:`FAST_KERNELS`)."""
@@ -136,11 +144,11 @@ class EnvConfig:
 
     @property
     def agent_obs_size(self) -> int:
-        return N_AGENT_FEATURES
+        return N_AGENT_FEATURES + (N_SHARED_FEATURES if self.share_estimate else 0)
 
     @property
     def central_obs_size(self) -> int:
-        return self.n_stations * N_AGENT_FEATURES + 2
+        return self.n_stations * self.agent_obs_size + 2
 
 
 @struct.dataclass
@@ -173,7 +181,8 @@ class Observation:
 
     Attributes:
       agents: [L, F] per-station features: x/h, y/h (h = half extent), t/t_max, received SNR
-        estimate (dB/20), direction-cosine estimate, cos and sin of the array axis.
+        estimate (dB/20), direction-cosine estimate, cos and sin of the array axis; with
+        ``share_estimate``, then (estimate - station) / h (F = 9).
       central: [L*F + 2] the central station's input: all stations' features and the DPD
         estimate / h.
     """
@@ -354,6 +363,8 @@ class LocationEnv:
         """The agents' observations from the intercepted data, the step and the central estimate."""
         features = aoa_agent_features if self.config.system == "aoa" else agent_features
         feats = features(u, known, t, t_max=self.config.t_max, half_extent=world.half_extent)
+        if self.config.share_estimate:
+            feats = jnp.concatenate([feats, (estimate - known.stations) / world.half_extent], axis=-1)
         central = jnp.concatenate([feats.ravel(), estimate / world.half_extent])
         return Observation(agents=feats, central=central)
 

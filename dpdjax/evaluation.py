@@ -20,24 +20,31 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
 
+from dpdjax.baselines.adaptive import sense_and_search
+from dpdjax.baselines.suite import SuiteBudget, run_suite
 from dpdjax.config import TrainConfig
 from dpdjax.env import EnvParams
+from dpdjax.errors import UsageError
+from dpdjax.maps import read_map
 from dpdjax.physics import World
 from dpdjax.plotting import save_map
 from dpdjax.runio import atomic_write_json, read_run
+from dpdjax.timing import timed
 from dpdjax.train import GREEDY, RANDOM, Trajectory, broadcast_world, make_components, rollout
 
 HELDOUT_MAP_SEED = 777  # key chain of the held-out maps: fold_in(PRNGKey(777), i) for map i
+ORACLE = "gradient (true world, oracle)"
 CLUMP_M = 500.0  # m: two stations closer than this share one position (the gaps on the 1 km ring are ~1.7 km apart)
 
 
-def heldout_worlds(n: int, *, n_regions: int = 8, random_emitter: bool = False,
+def heldout_worlds(n: int, *, n_regions: int = 8, random_emitter: bool = False, ring_regions: int = 0,
                    seed: int = HELDOUT_MAP_SEED) -> World:
     """``n`` held-out random maps (``World.random``), map i from key fold_in(PRNGKey(seed), i).
     A leading [n] axis on every leaf. Training maps come from the runner's key chain
     (``PRNGKey(training seed)``), never from this one."""
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jnp.arange(n))
-    return jax.vmap(lambda k: World.random(k, n_regions=n_regions, random_emitter=random_emitter))(keys)
+    return jax.vmap(lambda k: World.random(k, n_regions=n_regions, random_emitter=random_emitter,
+                                           ring_regions=ring_regions))(keys)
 
 
 def repeat_worlds(worlds: World, k: int) -> World:
@@ -49,8 +56,7 @@ def eval_env_params(config: TrainConfig) -> EnvParams:
     """The evaluation worlds of a config, one per episode: the default world, or
     (``random_worlds``) ``eval_episodes`` held-out maps (:func:`heldout_worlds`)."""
     if config.random_worlds:
-        return EnvParams(world=heldout_worlds(config.eval_episodes, n_regions=config.n_regions,
-                                              random_emitter=config.random_emitter))
+        return EnvParams(world=heldout_worlds(config.eval_episodes, **config.map_kwargs))
     return broadcast_world(World.default(), config.eval_episodes)
 
 
@@ -115,24 +121,107 @@ def summarize(greedy: Trajectory, random: Trajectory) -> dict:
     )
 
 
-def evaluate_run_dir(run_dir: str, out: str, *, step: Optional[int] = None, episodes: Optional[int] = None) -> dict:
-    """Evaluate a training run directory (``dpdjax evaluate``): the greedy and random policies
-    on the run's evaluation episodes (or the first ``episodes`` of that many starts).
+# The baselines ``evaluate_run_dir`` runs beside the policy (a smaller budget than the
+# experiments' SuiteBudget(): the command answers in minutes on a laptop for 256 maps).
+EVALUATE_BUDGET = SuiteBudget(n_starts=16, steps=200, population=64, generations=100, n_random=64)
+SENSE_AND_SEARCH = "sense and search (same starts)"
+RANDOM_POLICY = "random policy (same starts)"
 
-    Writes ``out/evaluation.json`` (the :func:`summarize` fields plus ``n_episodes``, ``run``,
-    ``step``, ``seed``, ``preset``) and ``out/evaluation.png`` (the first episode's world, the
-    greedy trajectories of up to 8 episodes). Returns the JSON dict.
+
+def run_sense_and_search(config: TrainConfig, worlds: World, key: jax.Array, *, fast_compile: bool = False):
+    """Sense and search (:mod:`dpdjax.baselines.adaptive`) in ``config``'s environment on
+    per-episode ``worlds`` ([N] batched), from the starts and noise of ``key`` (the agents'
+    evaluation key gives the agents' starts). Compiled once per shape. A host
+    :class:`~dpdjax.baselines.adaptive.PolicyTrajectory` [T, N, ...]."""
+    n = jax.tree.leaves(worlds)[0].shape[0]
+    env = make_components(config).env
+    traj, _, _ = timed(("sense and search", config.env, n),
+                       lambda w, k: sense_and_search(env, EnvParams(world=w), k, n_envs=n), (worlds, key),
+                       fast=fast_compile)
+    return jax.device_get(traj)
+
+
+def baseline_bounds(config: TrainConfig, worlds: World, key: jax.Array, *, shared_map: bool,
+                    budget: SuiteBudget = EVALUATE_BUDGET, fast_compile: bool = False):
+    """Every baseline on per-episode ``worlds`` ([N] batched): the suite (oracle, gradient / GA /
+    PSO on the empirical model, circle rule, random placement) once per map (``shared_map``:
+    every episode has the first episode's map, so once) and sense and search
+    (:mod:`dpdjax.baselines.adaptive`) from the episodes' starts (``key``: the agents' starts
+    and noise). Returns (name -> [N] final bounds in m, the map-level ones repeated per episode;
+    the oracle's geometries [N, L, 2]; sense and search's trajectories [T, N, L, 2])."""
+    n = jax.tree.leaves(worlds)[0].shape[0]
+    ss = run_sense_and_search(config, worlds, key, fast_compile=fast_compile)
+    maps = jax.tree.map(lambda x: x[:1], worlds) if shared_map else worlds
+    suite = run_suite(maps, config.env.n_stations, budget, fast_compile=fast_compile)
+    per_map = {name: np.asarray(r.bound_true, np.float64).reshape(r.bound_true.shape[0], -1).mean(1)
+               for name, r in suite.items()}
+    out = {name: np.broadcast_to(v, (n,)) if shared_map else v for name, v in per_map.items()}
+    out[SENSE_AND_SEARCH] = np.asarray(ss.bounds[-1], np.float64)
+    oracle_st = np.asarray(suite[ORACLE].stations)
+    oracle_st = np.broadcast_to(oracle_st, (n,) + oracle_st.shape[1:]) if shared_map else oracle_st
+    return out, oracle_st, np.asarray(ss.stations)
+
+
+def _map_for(run_config: TrainConfig, path) -> World:
+    """A user's map for this run (a one-line UsageError naming the field otherwise)."""
+    declared = read_map(path).n_stations
+    if declared is not None and declared != run_config.env.n_stations:
+        raise UsageError(f"n_stations: the map {path} is for {declared} stations, the run has "
+                         f"{run_config.env.n_stations}")
+    return World.from_file(path)
+
+
+def evaluate_run_dir(run_dir: str, out: str, *, step: Optional[int] = None, episodes: Optional[int] = None,
+                     map_path: Optional[str] = None, baselines: bool = True,
+                     budget: SuiteBudget = EVALUATE_BUDGET, fast_compile: bool = False) -> dict:
+    """Evaluate a training run directory (``python -m dpdjax.evaluate``): the greedy and random
+    policies, and (``baselines``) the oracle and the baselines of :func:`baseline_bounds`
+    (``budget``; ``fast_compile``: XLA at optimisation level 0, for tests).
+
+    Episodes: with ``map_path`` (a map file, :mod:`dpdjax.maps`), ``episodes`` (default: the
+    run's ``eval_episodes``) starts on that one map; without it, the run's evaluation episodes
+    (the held-out maps of a ``random_worlds`` run, one per episode; else the default map), or
+    the first ``episodes`` of that many.
+
+    Writes ``out/evaluation.json``: the :func:`summarize` fields plus ``n_episodes``, ``run``,
+    ``step``, ``seed``, ``preset``, ``map``, and with ``baselines`` ``oracle_bound_m`` (the
+    oracle's mean bound), ``ratio_to_oracle`` (the policy's final bound over the oracle's,
+    per map, then mean over episodes), ``baselines`` (name -> mean final bound, m),
+    ``baseline_ratios`` (name -> mean ratio to the oracle) and ``baseline_budget``; and
+    ``out/evaluation.png`` (the first episode's map, greedy trajectories of up to 8 episodes
+    on it, and the oracle's geometry). Returns the JSON dict.
     """
     run = read_run(run_dir, step)
-    config = run.config if episodes is None else dataclasses.replace(run.config, eval_episodes=episodes)
-    greedy, rand = jax.device_get(evaluate(config, run.runner.params))
-    result = dict(summarize(greedy, rand), n_episodes=config.eval_episodes, run=str(run_dir), step=run.step,
-                  seed=run.seed, preset=run.preset)
-    os.makedirs(out, exist_ok=True)
-    world = jax.tree.map(lambda x: x[0], eval_env_params(config).world)
+    n = run.config.eval_episodes if episodes is None else episodes
+    config = dataclasses.replace(run.config, eval_episodes=n)
+    if map_path is not None:
+        env_params = broadcast_world(_map_for(run.config, map_path), n)
+    else:
+        env_params = eval_env_params(config)
+    key = jax.random.PRNGKey(config.eval_seed)
+    greedy, rand = jax.device_get(evaluate(config, run.runner.params, env_params, key))
+    result = dict(summarize(greedy, rand), n_episodes=n, run=str(run_dir), step=run.step, seed=run.seed,
+                  preset=run.preset, map=None if map_path is None else str(map_path))
+    world = jax.tree.map(lambda x: x[0], env_params.world)
     stations = np.asarray(greedy.stations)  # [T, N, L, 2]
+    same_map = [i for i in range(n) if map_path is not None or not config.random_worlds or i == 0][:8]
+    geometries = {}
+    if baselines:
+        shared = map_path is not None or not config.random_worlds
+        bounds, oracle_st, _ = baseline_bounds(config, env_params.world, key, shared_map=shared, budget=budget,
+                                               fast_compile=fast_compile)
+        oracle = bounds[ORACLE]
+        final = np.asarray(greedy.bounds[-1], np.float64)
+        result.update(oracle_bound_m=float(oracle.mean()), ratio_to_oracle=float((final / oracle).mean()),
+                      baselines={k: float(v.mean()) for k, v in bounds.items()},
+                      baseline_ratios={k: float((v / oracle).mean()) for k, v in bounds.items()},
+                      random_policy_ratio=float((np.asarray(rand.bounds[-1], np.float64) / oracle).mean()),
+                      baseline_budget=dataclasses.asdict(budget))
+        geometries = {"oracle geometry": oracle_st[0]}
+    os.makedirs(out, exist_ok=True)
     save_map(os.path.join(out, "evaluation.png"), world,
-             trajectories={f"episode {i}": stations[:, i] for i in range(min(8, stations.shape[1]))},
-             title=f"{run.preset}, seed {run.seed}, update {run.step}: greedy trajectories")
+             trajectories={f"episode {i}": stations[:, i] for i in same_map}, geometries=geometries,
+             title=f"{run.preset}, seed {run.seed}, update {run.step}: greedy trajectories"
+                   + ("" if map_path is None else f" on {os.path.basename(str(map_path))}"))
     atomic_write_json(os.path.join(out, "evaluation.json"), result)
     return result

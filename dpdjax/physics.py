@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+import dpdjax.maps as maps
 import dpdjax.rng as rng
 from dpdjax.fastmath import cis, check_trig
 
@@ -297,6 +298,25 @@ def synthesize(key: Array, scenario: Scenario) -> Array:
 # ---------------------------------------------------------------------------------------
 # WORLD
 # ---------------------------------------------------------------------------------------
+def bilinear(grid: Array, points: Array, half_extent: float) -> Array:
+    """Bilinear interpolation of ``grid`` [ny, nx] (nodes on [-h, h]^2, row = y, column = x,
+    ny, nx >= 2) at ``points`` [..., 2] m, clamped to the map.  -> [...]. Differentiable in
+    ``points`` (piecewise linear) and in ``grid``."""
+    ny, nx = grid.shape
+    h = half_extent
+
+    def coord(v, n):  # fractional node index and the cell's lower node
+        f = jnp.clip((v + h) / (2 * h) * (n - 1), 0.0, n - 1.0)
+        i0 = jnp.clip(jnp.floor(f), 0, n - 2).astype(jnp.int32)
+        return i0, f - i0
+
+    i0, tx = coord(points[..., 0], nx)
+    j0, ty = coord(points[..., 1], ny)
+    g = grid.astype(points.dtype)
+    return ((1 - ty) * ((1 - tx) * g[j0, i0] + tx * g[j0, i0 + 1])
+            + ty * ((1 - tx) * g[j0 + 1, i0] + tx * g[j0 + 1, i0 + 1]))
+
+
 # The default low-SNR regions, each a cluster of anisotropic Gaussian bumps in dB, given in
 # polar form around the emitter: (range m, bearing deg, radial std m, tangential std m, peak dB).
 # Three clusters cut the ring of best positions just outside the 1 km forbidden disc (at
@@ -347,6 +367,9 @@ class World:
       region_angles: [R] rad (principal axis); region_db: [R] dB (peak noise rise, >= 0).
       freqs: [J] Hz; waveform: [J, K] complex (see :class:`Scenario`).
       snr_db: [] dB, SNR per element per bin at ``ref_distance`` in a clear region.
+      noise_grid: None, or [ny, nx] dB: a noise rise sampled on a regular grid of nodes covering
+        the map (row j at y = -h + 2h j / (ny - 1), column i at x = -h + 2h i / (nx - 1)),
+        interpolated bilinearly and added to the bumps (a user's map, :meth:`from_file`).
       extent, forbidden_radius, ref_distance: static floats, m.
       carrier_hz: static float; n_elements: static int.
 
@@ -365,6 +388,7 @@ class World:
     freqs: Array
     waveform: Array
     snr_db: Array
+    noise_grid: Array | None = None
     extent: float = struct.field(pytree_node=False, default=10_000.0)
     forbidden_radius: float = struct.field(pytree_node=False, default=1_000.0)
     ref_distance: float = struct.field(pytree_node=False, default=DEFAULT_REF_DISTANCE)
@@ -421,20 +445,32 @@ class World:
 
     @classmethod
     def random(cls, key: Array, *, n_regions: int = 8, random_emitter: bool = False,
-               base: "World | None" = None) -> "World":
+               ring_regions: int = 0, base: "World | None" = None) -> "World":
         """A random map: ``n_regions`` bumps with random centres, shapes and depths.
 
         Jittable and vmappable over ``key`` (shapes depend only on ``n_regions``), so a batch
         of worlds is ``jax.vmap(lambda k: World.random(k))(keys)``. Bump centres lie at a
         uniform bearing and a uniform distance in [1.2 forbidden_radius, 0.45 extent] from
         the emitter; stds 250-900 m; peaks 10-22 dB. With ``random_emitter`` the emitter is
-        uniform in the central half of the map.
+        uniform in the central half of the map. The first ``ring_regions`` bumps are centred
+        on the ring of best free-space positions instead, at a uniform distance in
+        [1.1, 1.7] forbidden_radius (each then cuts that ring, as the default map's clusters
+        do); their radii come from their own key (``fold_in(key, 1)``), so ``ring_regions=0``
+        draws exactly the maps it drew before.
         """
         base = cls.default() if base is None else base
+        _check(isinstance(n_regions, int) and n_regions >= 1, "n_regions",
+               f"must be an integer >= 1, got {n_regions!r}")
+        _check(isinstance(ring_regions, int) and 0 <= ring_regions <= n_regions, "ring_regions",
+               f"must be an integer in [0, n_regions = {n_regions}], got {ring_regions!r}")
         k_em, k_r, k_th, k_s, k_a, k_db = jax.random.split(key, 6)
         half = base.extent / 2
         r_min = 1.2 * base.forbidden_radius
         radius = jax.random.uniform(k_r, (n_regions,), minval=r_min, maxval=0.9 * half)
+        if ring_regions:
+            ring = jax.random.uniform(jax.random.fold_in(key, 1), (n_regions,), minval=1.1 * base.forbidden_radius,
+                                      maxval=1.7 * base.forbidden_radius)
+            radius = jnp.where(jnp.arange(n_regions) < ring_regions, ring, radius)
         theta = jax.random.uniform(k_th, (n_regions,), minval=-jnp.pi, maxval=jnp.pi)
         if random_emitter:
             emitter = jax.random.uniform(k_em, (2,), minval=-half / 2, maxval=half / 2)
@@ -449,9 +485,21 @@ class World:
             region_db=jax.random.uniform(k_db, (n_regions,), minval=10.0, maxval=22.0),
         )
 
+    @classmethod
+    def from_file(cls, path) -> "World":
+        """A user's map from a JSON file of bumps or an ``.npz`` noise grid (:mod:`dpdjax.maps`
+        documents both formats). A malformed file is a UsageError naming the file's field."""
+        spec = maps.read_map(path)
+        try:
+            world = cls.create(**spec.kwargs)
+        except ValueError as e:
+            raise maps.file_error(spec, e) from None
+        return world if spec.noise_db is None else world.replace(noise_grid=jnp.asarray(spec.noise_db))
+
     def empirical(self) -> "World":
         """The same world without the low-SNR regions: what GA/PSO optimise on (paper Fig. 7)."""
-        return self.replace(region_db=jnp.zeros_like(self.region_db))
+        grid = None if self.noise_grid is None else jnp.zeros_like(self.noise_grid)
+        return self.replace(region_db=jnp.zeros_like(self.region_db), noise_grid=grid)
 
     # -- fields ------------------------------------------------------------------------
     @property
@@ -469,7 +517,10 @@ class World:
         u = rel[..., 0] * c + rel[..., 1] * s
         v = -rel[..., 0] * s + rel[..., 1] * c
         q = (u / self.region_scales[:, 0]) ** 2 + (v / self.region_scales[:, 1]) ** 2
-        return jnp.sum(self.region_db * jnp.exp(-0.5 * q), axis=-1)
+        bumps = jnp.sum(self.region_db * jnp.exp(-0.5 * q), axis=-1)
+        if self.noise_grid is None:
+            return bumps
+        return bumps + bilinear(self.noise_grid, points, self.half_extent)
 
     def noise_var(self, points: Array) -> Array:
         """Per-element noise variance sigma^2 at ``points`` [..., 2] -> [...] (floor = 1)."""

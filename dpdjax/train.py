@@ -210,7 +210,7 @@ def sample_env_params(parts: Components, key: Array, n: int) -> EnvParams:
     """Per-environment worlds: the default map, or random maps (``random_worlds``)."""
     cfg = parts.config
     if cfg.random_worlds:
-        draw = lambda k: World.random(k, n_regions=cfg.n_regions, random_emitter=cfg.random_emitter)
+        draw = lambda k: World.random(k, **cfg.map_kwargs)
         return EnvParams(world=jax.vmap(draw)(jax.random.split(key, n)))
     return broadcast_world(World.default(), n)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Callable, List, NamedTuple, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import jax
 
@@ -35,14 +35,17 @@ class Setup(NamedTuple):
 
 
 def parse(description: str, argv=None, *, seeds: bool = False, seed: Optional[str] = None,
-          extra: Optional[Callable[[argparse.ArgumentParser], object]] = None) -> Setup:
+          extra: Optional[Callable[[argparse.ArgumentParser], object]] = None,
+          presets: Optional[Dict[str, ExperimentPreset]] = None) -> Setup:
     """Parse an experiment's command line: ``--preset``, ``--out``, ``--cache``, ``--runs``, and
     ``--seeds`` (``seeds``) and / or ``--seed`` (``seed``: its help text), plus what ``extra(parser)``
-    adds; create the directories.
+    adds; create the directories. ``presets``: the experiment presets ``--preset`` names
+    (default :data:`~experiments.presets.EXPERIMENT_PRESETS`).
     :attr:`Setup.seeds` is ``--seeds`` (or the preset's) where there is ``--seeds``, else
     ``(--seed,)``."""
     p = OneLineParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", choices=sorted(EXPERIMENT_PRESETS), default="paper")
+    presets = EXPERIMENT_PRESETS if presets is None else presets
+    p.add_argument("--preset", choices=sorted(presets), default="paper")
     p.add_argument("--out", required=True, help="output directory (created)")
     p.add_argument("--cache", default=None,
                    help="cache of trained runs (default OUT/cache); experiments may share one")
@@ -54,7 +57,7 @@ def parse(description: str, argv=None, *, seeds: bool = False, seed: Optional[st
     if extra is not None:
         extra(p)
     args = p.parse_args(argv)
-    preset = EXPERIMENT_PRESETS[args.preset]
+    preset = presets[args.preset]
     out = Path(args.out)
     cache = Path(args.cache) if args.cache else out / "cache"
     out.mkdir(parents=True, exist_ok=True)

@@ -6,9 +6,11 @@ trained without the information-bottleneck term, ``HParams(ib_lambda=0)``).
 * quick preset: :func:`quick_runs` trains comm and naive for every seed and comm_noib for the
   first, vmapped over (seed, HParams), and caches them under ``CACHE/quick-<digest>`` (the
   digest of the training config, the seeds and every variant's HParams).
-* paper preset: run directories ``RUNS/paper_{comm,naive}_s{seed}`` (``python -m dpdjax.train
-  --preset paper``) and ``CACHE/paper_comm_noib_s{seed}``; a missing or unfinished one is
-  trained or resumed with :func:`dpdjax.training_run.train_run` (:func:`train_run_dir`).
+* paper preset: run directories ``RUNS/{training}_{comm,naive}_s{seed}`` (``python -m dpdjax.train
+  --preset {training}``; ``training`` is the experiment preset's training preset: paper, or
+  general for :mod:`experiments.generalization`) and ``CACHE/{training}_comm_noib_s{seed}``; a
+  missing or unfinished one is trained or resumed with :func:`dpdjax.training_run.train_run`
+  (:func:`train_run_dir`).
 """
 
 from __future__ import annotations
@@ -179,9 +181,9 @@ def train_run_dir(directory: Path, config: TrainConfig, hparams: HParams, seed: 
 
 
 def paper_run(preset: ExperimentPreset, variant: str, seed: int, *, runs: Path, cache: Path) -> TrainedRun:
-    """RUNS/paper_{comm,naive}_s{seed} or CACHE/paper_comm_noib_s{seed}, trained or resumed if
-    it has no summary.json."""
-    directory = Path(cache if variant == "comm_noib" else runs) / f"paper_{variant}_s{seed}"
+    """RUNS/{training}_{comm,naive}_s{seed} or CACHE/{training}_comm_noib_s{seed} (``training``:
+    the preset's training preset, e.g. paper_comm_s0), trained or resumed if it has no summary.json."""
+    directory = Path(cache if variant == "comm_noib" else runs) / f"{preset.training}_{variant}_s{seed}"
     if not (directory / SUMMARY_FILE).exists():
         overrides = VARIANTS[variant][1]
         what = f"HParams({', '.join(f'{k}={v:g}' for k, v in overrides.items())}); " if overrides else ""

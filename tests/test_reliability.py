@@ -190,7 +190,7 @@ def test_evaluate_command_reproduces_the_summary(reference, tmp_path):
     from dpdjax.cli import main
     summary = json.loads(open(os.path.join(reference, "summary.json")).read())
     out = tmp_path / "eval"
-    assert main(["evaluate", "--run", reference, "--out", str(out)]) == 0
+    assert main(["evaluate", "--run", reference, "--out", str(out), "--no-baselines"]) == 0
     result = json.loads((out / "evaluation.json").read_text())
     for k in ("final_bound_m", "random_bound_m", "initial_bound_m", "final_clumped_fraction"):
         assert result[k] == pytest.approx(summary[k], rel=1e-6), k

@@ -1,0 +1,227 @@
+"""Generalization: trained agents and every baseline on held-out maps none of them trained on.
+
+    python -m experiments.generalization --preset {quick,paper} --out DIR [--runs RUNS] [--cache CACHE]
+        [--seeds 0 1 2]
+
+Maps: ``n_static`` held-out maps of the training preset's distribution (paper: 256 maps of the
+``general`` preset, random low-SNR regions, three of them cutting the ring of best positions,
+and a random emitter in the central half; :func:`dpdjax.evaluation.heldout_worlds`, key chain
+777, which training never draws), one episode each from the fixed evaluation starts.
+
+Methods, all scored by the true map's bound after ``t_max`` steps:
+
+* agents with messages and naive agents (paper: ``RUNS/general_{comm,naive}_s{seed}``, what
+  ``python -m dpdjax.train --preset general [--no-comm]`` writes there; a missing one is
+  trained; quick: the ``general_quick`` preset vmapped over seeds, cached), greedy;
+* sense and search (:mod:`dpdjax.baselines.adaptive`: the agents' observations, moves, step
+  budget, starts and noise) and the uniform random policy (same starts and noise);
+* placements with a model of the map and the true emitter: the oracle (projected gradient on
+  the true map, multi-start), gradient / GA / PSO on the empirical model (the map without its
+  low-SNR regions), the circle rule.
+
+Per method: the mean final bound, the ratio to the per-map oracle (mean, standard error over
+maps, median, 90th percentile), the fraction of final stations in low-SNR regions, and the
+difference of its ratio to the agents' with messages paired by map (mean, standard error, p).
+Agents' numbers average the seeds on each map. Messages vs naive: Welch's test with seeds as
+the unit (each seed's mean ratio over the maps). The issue's targets (ratio <= 1.10; below
+every baseline by more than twice the paired standard error) are evaluated in ``targets``.
+
+Writes DIR/generalization.{json,md}, DIR/generalization.png (the ratio distributions) and
+DIR/generalization_maps.png (six held-out maps: agents' and sense and search's trajectories,
+the oracle's geometry). The baselines' results are cached in CACHE (keyed by maps and budget).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+from pathlib import Path
+from typing import Dict
+
+import jax
+import numpy as np
+
+from dpdjax.baselines.suite import SuiteBudget, SuiteResult, run_suite
+from dpdjax.cliutil import run_command
+from dpdjax.evaluation import ORACLE, heldout_worlds, run_sense_and_search
+from dpdjax.plotting import new_figure, plot_map
+from dpdjax.runio import jsonable
+from experiments import cli, stats
+from experiments.presets import ExperimentPreset
+from experiments.rollouts import evaluate_run
+from experiments.runs import VARIANT_LABELS
+
+NAME = "generalization"
+AGENTS, NAIVE = VARIANT_LABELS["comm"], VARIANT_LABELS["naive"]
+SEARCH, RANDOM_POLICY = "sense and search", "random policy"
+MODEL_METHODS = (ORACLE, "gradient (empirical)", "GA (empirical)", "PSO (empirical)", "circle rule")
+TARGET_RATIO = 1.10
+
+GENERALIZATION_PRESETS: Dict[str, ExperimentPreset] = {p.name: p for p in (
+    ExperimentPreset(name="quick", training="general_quick", seeds=(0, 1), fast_compile=True,
+                     static=SuiteBudget(n_starts=4, steps=30, population=8, generations=10, n_random=16),
+                     n_static=16, starts_per_map=1, episodes=2, n_est=10, claim_ii_episodes=4, claim_ii_n_est=4),
+    ExperimentPreset(name="paper", training="general", seeds=(0, 1, 2), fast_compile=False,
+                     static=SuiteBudget(n_starts=32, steps=300, population=64, generations=150, n_random=64),
+                     n_static=256, starts_per_map=1, episodes=6, n_est=10, claim_ii_episodes=4, claim_ii_n_est=4),
+)}
+
+
+def suite_cached(preset: ExperimentPreset, maps, cache: Path) -> Dict[str, SuiteResult]:
+    """:func:`run_suite` of the model-based methods on ``maps``, cached in CACHE/suite-<digest>.npz
+    (the digest of the map distribution, count, station count and budget)."""
+    train = preset.train
+    key = dict(maps=train.map_kwargs, n=preset.n_static, L=train.env.n_stations, budget=dataclasses.asdict(preset.static),
+               methods=MODEL_METHODS, fast=preset.fast_compile)
+    digest = hashlib.sha256(json.dumps(jsonable(key), sort_keys=True).encode()).hexdigest()[:12]
+    path = Path(cache) / f"suite-{digest}.npz"
+    if path.exists():
+        with np.load(path) as z:
+            walls = json.loads(str(z["walls"]))
+            return {m: SuiteResult(*(z[f"{i}/{f}"] for f in ("stations", "bound_true", "bound_empirical", "in_low_snr")),
+                                   compile_s=walls[m][0], run_s=walls[m][1]) for i, m in enumerate(MODEL_METHODS)}
+    res = run_suite(maps, train.env.n_stations, preset.static, MODEL_METHODS, fast_compile=preset.fast_compile)
+    arrays = {f"{i}/{f}": getattr(res[m], f) for i, m in enumerate(MODEL_METHODS)
+              for f in ("stations", "bound_true", "bound_empirical", "in_low_snr")}
+    walls = {m: (res[m].compile_s, res[m].run_s) for m in MODEL_METHODS}
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, walls=json.dumps(walls), **arrays)
+    tmp.replace(path)
+    return res
+
+
+def method_row(bounds: np.ndarray, oracle: np.ndarray, low: np.ndarray, reference=None) -> dict:
+    """One method's statistics from its per-map final bounds [maps] (m), the oracle's [maps] and
+    the per-map fraction of stations in low-SNR regions [maps]; ``reference``: the per-map
+    ratios to pair with (the agents with messages)."""
+    ratio = bounds / oracle
+    row = dict(final_bound_m=float(bounds.mean()), final_bound_se_m=stats.standard_error(bounds),
+               ratio_mean=float(ratio.mean()), ratio_se=stats.standard_error(ratio),
+               ratio_median=float(np.median(ratio)), ratio_p90=float(np.percentile(ratio, 90)),
+               in_low_snr=float(low.mean()), in_low_snr_se=stats.standard_error(low), n_maps=int(ratio.size),
+               ratios=ratio.tolist())
+    if reference is not None:
+        row["minus_agents_paired"] = stats.paired(ratio, reference)
+    return row
+
+
+def table(result: dict) -> str:
+    rows = result["methods"]
+    lines = ["| method | final bound (m) | ratio to oracle: mean ± s.e. | median | 90th pct | "
+             "stations in low-SNR | minus agents (paired by map) |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name, r in rows.items():
+        d = r.get("minus_agents_paired")
+        paired = "" if d is None else (f"{d['difference']:+.3f} ± {d['standard_error']:.3f}"
+                                       + ("" if d["p"] is None else f" (p = {d['p']:.2g})"))
+        lines.append(f"| {name} | {r['final_bound_m']:.3f} | {r['ratio_mean']:.3f} ± {r['ratio_se']:.3f} | "
+                     f"{r['ratio_median']:.3f} | {r['ratio_p90']:.3f} | {r['in_low_snr']:.3f} | {paired} |")
+    w, t = result["messages_vs_naive"], result["targets"]
+    p = "n/a" if w["p"] is None else f"{w['p']:.3g}"
+    lines += ["", f"{result['n_maps']} held-out maps (one episode each, {result['t_max']} steps, "
+              f"{result['n_stations']} stations); agents: mean over seeds {result['seeds']} on each map. "
+              "Standard errors over maps; paired differences are the method's ratio minus the agents' "
+              "with messages on the same map.",
+              "",
+              f"- messages vs naive, seeds as the unit (each seed's mean ratio): "
+              f"{w['difference']:+.3f} ± {w['standard_error']:.3f}, Welch p = {p} "
+              f"({'significant' if w['significant'] else 'not significant'}, {w['n_a']} + {w['n_b']} seeds); "
+              f"per seed with messages {np.round(result['per_seed_ratio'][AGENTS], 3).tolist()}, "
+              f"naive {np.round(result['per_seed_ratio'][NAIVE], 3).tolist()}",
+              f"- target mean ratio <= {TARGET_RATIO}: {'met' if t['ratio_met'] else 'not met'} "
+              f"({rows[AGENTS]['ratio_mean']:.3f})",
+              "- target below every baseline by more than twice the paired s.e.: "
+              + ("met" if t["below_every_baseline"] else "not met; not below: " + ", ".join(t["not_below"]))]
+    return "\n".join(lines) + "\n"
+
+
+def plot_ratios(path: Path, result: dict) -> None:
+    names = list(result["methods"])
+    fig = new_figure(figsize=(8, 0.45 * len(names) + 1.5))
+    ax = fig.subplots()
+    ax.boxplot([result["methods"][n]["ratios"] for n in names], orientation="horizontal", whis=(10, 90), showfliers=False,
+               showmeans=True, tick_labels=names)
+    ax.axvline(1.0, color="k", lw=0.8)
+    ax.axvline(TARGET_RATIO, color="C3", lw=0.8, ls="--", label=f"target {TARGET_RATIO}")
+    ax.set_xscale("log")
+    ax.invert_yaxis()
+    ax.set_xlabel("final bound / per-map oracle (box: quartiles, whiskers: 10th-90th percentile, triangle: mean)")
+    ax.set_title(f"{result['n_maps']} held-out maps, {result['n_stations']} stations ({result['preset']} preset)")
+    ax.legend(loc="lower right", fontsize=8)
+    ax.grid(True, axis="x", which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def plot_maps(path: Path, maps, agents_st: np.ndarray, search_st: np.ndarray, oracle_st: np.ndarray,
+              ratios: dict, n: int = 6) -> None:
+    fig = new_figure(figsize=(15, 10))
+    axes = fig.subplots(2, 3).ravel()
+    for i, ax in enumerate(axes[:n]):
+        world = jax.tree.map(lambda x: x[i], maps)
+        plot_map(ax, world, trajectories={"agents (seed 0)": agents_st[:, i], SEARCH: search_st[:, i]},
+                 geometries={"oracle": oracle_st[i]},
+                 title=f"held-out map {i}: agents {ratios[AGENTS][i]:.2f}x, search {ratios[SEARCH][i]:.2f}x")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+
+
+def main(argv=None) -> dict:
+    setup = cli.parse(__doc__.split("\n\n")[0], argv, seeds=True, presets=GENERALIZATION_PRESETS)
+    preset, out = setup.preset, setup.out
+    t0 = time.perf_counter()
+    runs = {AGENTS: setup.trained("comm"), NAIVE: setup.trained("naive")}
+    train = preset.train
+    maps = heldout_worlds(preset.n_static, **train.map_kwargs)
+    key = jax.random.PRNGKey(train.eval_seed)
+    suite = suite_cached(preset, maps, setup.cache)
+    oracle = suite[ORACLE].bound_true.astype(np.float64)
+    per_map, low, per_seed_ratio, trajectories = {}, {}, {}, {}
+    for label, rs in runs.items():
+        finals, lows = [], []
+        for i, r in enumerate(rs):
+            greedy, rand, _, _ = evaluate_run(preset, r, maps, key)
+            finals.append(np.asarray(greedy.bounds[-1], np.float64))
+            lows.append(np.asarray(greedy.in_low_snr[-1], np.float64).mean(-1))
+            if i == 0 and label == AGENTS:
+                trajectories[AGENTS] = np.asarray(greedy.stations)
+                per_map[RANDOM_POLICY] = np.asarray(rand.bounds[-1], np.float64)
+                low[RANDOM_POLICY] = np.asarray(rand.in_low_snr[-1], np.float64).mean(-1)
+        finals = np.stack(finals)  # [seeds, maps]
+        per_seed_ratio[label] = (finals / oracle).mean(1).tolist()
+        per_map[label] = finals.mean(0)
+        low[label] = np.mean(lows, 0)
+    ss = run_sense_and_search(train, maps, key, fast_compile=preset.fast_compile)
+    per_map[SEARCH] = np.asarray(ss.bounds[-1], np.float64)
+    low[SEARCH] = np.asarray(ss.in_low_snr[-1], np.float64).mean(-1)
+    trajectories[SEARCH] = np.asarray(ss.stations)
+    for m in MODEL_METHODS:
+        per_map[m] = suite[m].bound_true.astype(np.float64)
+        low[m] = suite[m].in_low_snr.astype(np.float64).mean(-1)
+    order = [AGENTS, NAIVE, SEARCH, *MODEL_METHODS[1:], RANDOM_POLICY, ORACLE]
+    ref = per_map[AGENTS] / oracle
+    methods = {m: method_row(per_map[m], oracle, low[m], None if m == AGENTS else ref) for m in order}
+    baselines = [m for m in order if m not in (AGENTS, ORACLE)]
+    not_below = [m for m in baselines
+                 if not -methods[m]["minus_agents_paired"]["difference"] < -2 * methods[m]["minus_agents_paired"]["standard_error"]]
+    targets = dict(ratio=TARGET_RATIO, ratio_met=bool(methods[AGENTS]["ratio_mean"] <= TARGET_RATIO),
+                   below_every_baseline=not not_below, not_below=not_below,
+                   rule="agents' mean ratio lower than the baseline's by more than 2 paired standard errors")
+    result = dict(cli.meta(preset, experiment=NAME, seeds_used=list(setup.seeds)), n_maps=preset.n_static,
+                  n_stations=train.env.n_stations, t_max=train.env.t_max, seeds=list(setup.seeds),
+                  methods=methods, oracle_bound_m=oracle.tolist(), per_seed_ratio=per_seed_ratio,
+                  messages_vs_naive=stats.welch(per_seed_ratio[AGENTS], per_seed_ratio[NAIVE]), targets=targets,
+                  runs={k: [r.source for r in v] for k, v in runs.items()},
+                  suite_wall_s={m: dict(compile=suite[m].compile_s, run=suite[m].run_s) for m in MODEL_METHODS})
+    plot_ratios(out / f"{NAME}.png", result)
+    plot_maps(out / f"{NAME}_maps.png", maps, trajectories[AGENTS], trajectories[SEARCH],
+              suite[ORACLE].stations, {k: per_map[k] / oracle for k in (AGENTS, SEARCH)})
+    result["wall_s"] = time.perf_counter() - t0
+    return cli.write_results(out, NAME, result, table(result), result["wall_s"])
+
+
+if __name__ == "__main__":
+    import sys
+    sys.exit(run_command(main))
