@@ -211,10 +211,11 @@ def _general_config(n_stations: int) -> TrainConfig:
     # The generalist: the paper's stations and moves on a distribution of maps (random low-SNR
     # regions, three of them cutting the ring of best positions, and a random emitter in the
     # central half of the map), scored on held-out maps. The central station broadcasts its DPD
-    # estimate (EnvConfig.share_estimate), the information the sense-and-search baseline
-    # (dpdjax.baselines.adaptive) has too; the environment runs its fast kernels.
+    # estimate (EnvConfig.share_estimate) and each station sees its measured noise rise
+    # (EnvConfig.measured_rise): the information the sense-and-search baseline
+    # (dpdjax.baselines.adaptive) has and uses; the environment runs its fast kernels.
     base = _paper_config()
-    env = dataclasses.replace(base.env, n_stations=n_stations, share_estimate=True).fast()
+    env = dataclasses.replace(base.env, n_stations=n_stations, share_estimate=True, measured_rise=True).fast()
     return dataclasses.replace(base, env=env, random_worlds=True, random_emitter=True, ring_regions=3,
                                n_updates=400)
 
@@ -225,7 +226,7 @@ PRESETS.update({name: Preset(name, _general_config(L), _PAPER_HPARAMS,
                 for L, name in GENERAL_PRESETS.items()})
 PRESETS["general_quick"] = Preset(
     "general_quick", dataclasses.replace(PRESETS["quick"].config, env=dataclasses.replace(
-        PRESETS["quick"].config.env, share_estimate=True).fast(), random_worlds=True, random_emitter=True,
+        PRESETS["quick"].config.env, share_estimate=True, measured_rise=True).fast(), random_worlds=True, random_emitter=True,
         ring_regions=3), description="the generalization experiment's quick preset: a tiny configuration for tests")
 
 

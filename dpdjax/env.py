@@ -83,6 +83,11 @@ class EnvConfig:
         estimate relative to the station, (estimate - station) / h (two more features): the
         central station broadcasts its estimate (the generalist presets, where the emitter is
         unknown). False (default): only the central station sees the estimate (the paper).
+      measured_rise: every station's features end with its measured noise rise / 20: the
+        largest free-space-corrected SNR any station has measured so far in the episode
+        (``EnvState.clear_level``) minus its own, SNR_dB + 20 log10(distance to the estimate),
+        which is the same everywhere outside low-SNR regions (one more feature; what the
+        sense-and-search rule computes, :mod:`dpdjax.baselines.adaptive`).
 
     ``EnvConfig().fast()`` is the same environment with the fast kernels
     (:data:`FAST_KERNELS`): the same model and observations to rounding, not the same bits.
@@ -103,6 +108,7 @@ class EnvConfig:
     materialize: bool = False
     system: str = "dpd"
     share_estimate: bool = False
+    measured_rise: bool = False
 
     def __post_init__(self):
         def bad(field, msg):
@@ -131,8 +137,9 @@ class EnvConfig:
         if not (isinstance(self.reset_refine, int) and self.reset_refine >= 0):
             bad("reset_refine", f"must be an integer >= 0, got {self.reset_refine!r}")
         systems.check_system(self.system)
-        if not isinstance(self.share_estimate, bool):
-            bad("share_estimate", f"must be True or False, got {self.share_estimate!r}")
+        for name in ("share_estimate", "measured_rise"):
+            if not isinstance(getattr(self, name), bool):
+                bad(name, f"must be True or False, got {getattr(self, name)!r}")
 
     def fast(self) -> "EnvConfig":
         """This configuration with the fast kernels (:data:`FAST_KERNELS`)."""
@@ -144,7 +151,7 @@ class EnvConfig:
 
     @property
     def agent_obs_size(self) -> int:
-        return N_AGENT_FEATURES + (N_SHARED_FEATURES if self.share_estimate else 0)
+        return N_AGENT_FEATURES + (N_SHARED_FEATURES if self.share_estimate else 0) + int(self.measured_rise)
 
     @property
     def central_obs_size(self) -> int:
@@ -167,12 +174,15 @@ class EnvState:
       estimate: [2] m, the central station's current DPD estimate.
       t: [] int32, steps taken.
       bound: [] m, error bound of the current geometry.
+      clear_level: [] dB, with ``measured_rise``: the largest free-space-corrected SNR measured
+        so far (None otherwise).
     """
 
     stations: Array
     estimate: Array
     t: Array
     bound: Array
+    clear_level: Array | None = None
 
 
 @struct.dataclass
@@ -184,7 +194,7 @@ class Observation:
         estimate (dB/20), direction-cosine estimate, cos and sin of the array axis; with
         ``share_estimate``, then (estimate - station) / h (F = 9).
       central: [L*F + 2] the central station's input: all stations' features and the DPD
-        estimate / h.
+        estimate / h; with ``measured_rise``, then the measured noise rise / 20.
     """
 
     agents: Array
@@ -257,6 +267,13 @@ def station_features(known: Scenario, t: Array, snr: Array, cos_hat: Array, *, t
         jnp.cos(ang)[:, None],
         jnp.sin(ang)[:, None],
     ], axis=-1)
+
+
+def _corrected_snr(feats: Array, known: Scenario, estimate: Array) -> Array:
+    """Each station's measured SNR corrected for free-space loss to the estimate,
+    SNR_dB + 20 log10(d / 1 m): the same everywhere outside low-SNR regions.  [L] dB."""
+    dist = jnp.maximum(jnp.linalg.norm(known.stations - estimate, axis=-1), 1.0)
+    return feats[:, 3] * 20.0 + 20.0 * jnp.log10(dist)
 
 
 class LocationEnv:
@@ -359,12 +376,33 @@ class LocationEnv:
                          derivatives=c.tracker_derivatives, trig=c.trig)
         return jnp.where(jnp.all(jnp.isfinite(new)), new, estimate)
 
-    def observe(self, u: Array, known: Scenario, t: Array, estimate: Array, world: World) -> Observation:
-        """The agents' observations from the intercepted data, the step and the central estimate."""
+    def _features(self, u: Array, known: Scenario, t: Array, world: World) -> Array:
         features = aoa_agent_features if self.config.system == "aoa" else agent_features
-        feats = features(u, known, t, t_max=self.config.t_max, half_extent=world.half_extent)
+        return features(u, known, t, t_max=self.config.t_max, half_extent=world.half_extent)
+
+    def clear_level(self, u: Array, known: Scenario, t: Array, estimate: Array, world: World,
+                    previous: Array | None = None) -> Array | None:
+        """With ``measured_rise``: the largest free-space-corrected SNR (dB) measured so far,
+        ``previous`` (None at reset) updated with this interception's stations; else None."""
+        if not self.config.measured_rise:
+            return None
+        level = jnp.max(_corrected_snr(self._features(u, known, t, world), known, estimate))
+        return level if previous is None else jnp.maximum(previous, level)
+
+    def observe(self, u: Array, known: Scenario, t: Array, estimate: Array, world: World,
+                clear_level: Array | None = None) -> Observation:
+        """The agents' observations from the intercepted data, the step and the central
+        estimate; ``clear_level``: the previous :meth:`clear_level` (``measured_rise``; None at
+        reset)."""
+        feats = self._features(u, known, t, world)
+        extra = []
         if self.config.share_estimate:
-            feats = jnp.concatenate([feats, (estimate - known.stations) / world.half_extent], axis=-1)
+            extra.append((estimate - known.stations) / world.half_extent)
+        if self.config.measured_rise:
+            level = self.clear_level(u, known, t, estimate, world, clear_level)
+            extra.append(((level - _corrected_snr(feats, known, estimate)) / 20.0)[:, None])
+        if extra:
+            feats = jnp.concatenate([feats, *extra], axis=-1)
         central = jnp.concatenate([feats.ravel(), estimate / world.half_extent])
         return Observation(agents=feats, central=central)
 
@@ -377,7 +415,8 @@ class LocationEnv:
         u, known = self.sense(k_sense, world, truth)
         estimate = self.locate(u, known, world)
         t = jnp.zeros((), jnp.int32)
-        state = EnvState(stations=stations, estimate=estimate, t=t, bound=self.bound(truth))
+        state = EnvState(stations=stations, estimate=estimate, t=t, bound=self.bound(truth),
+                         clear_level=self.clear_level(u, known, t, estimate, world))
         return self.observe(u, known, t, estimate, world), state
 
     def step(self, key: Array, state: EnvState, actions: Array, params: EnvParams
@@ -389,8 +428,9 @@ class LocationEnv:
         estimate = self.track(u, known, state.estimate, world)
         t = state.t + 1
         bound = self.bound(truth)
-        new_state = EnvState(stations=stations, estimate=estimate, t=t, bound=bound)
-        obs = self.observe(u, known, t, estimate, world)
+        new_state = EnvState(stations=stations, estimate=estimate, t=t, bound=bound,
+                             clear_level=self.clear_level(u, known, t, estimate, world, state.clear_level))
+        obs = self.observe(u, known, t, estimate, world, state.clear_level)
         done = t >= self.config.t_max
         info = {
             "bound": bound,

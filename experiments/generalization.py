@@ -64,8 +64,7 @@ GENERALIZATION_PRESETS: Dict[str, ExperimentPreset] = {p.name: p for p in (
                      static=SuiteBudget(n_starts=4, steps=30, population=8, generations=10, n_random=16),
                      n_static=16, starts_per_map=1, episodes=2, n_est=10, claim_ii_episodes=4, claim_ii_n_est=4),
     ExperimentPreset(name="paper", training="general", seeds=(0, 1, 2), fast_compile=False,
-                     static=SuiteBudget(n_starts=32, steps=300, population=64, generations=150, n_random=64),
-                     n_static=256, starts_per_map=1, episodes=6, n_est=10, claim_ii_episodes=4, claim_ii_n_est=4),
+                     static=SuiteBudget(), n_static=256, starts_per_map=1, episodes=6, n_est=10, claim_ii_episodes=4, claim_ii_n_est=4),
 )}
 
 

@@ -94,6 +94,35 @@ def test_share_estimate_broadcasts_the_central_estimate():
         EnvConfig(share_estimate=1)
 
 
+def test_measured_rise_tracks_the_true_noise_rise():
+    """The measured noise rise (clear level minus the station's corrected SNR, from signals
+    only) is 0 for the clearest station at reset, never negative, and follows the true noise
+    rise of the map along random walks (correlation > 0.9, bias under 3 dB)."""
+    config = PRESETS["general"].config
+    env = LocationEnv(config.env)
+    assert config.env.measured_rise and config.env.agent_obs_size == 10
+    worlds = EnvParams(world=heldout_worlds(32, **config.map_kwargs))
+
+    @jax.jit
+    def walk(key):
+        obs, state = jax.vmap(env.reset)(jax.random.split(key, 32), worlds)
+
+        def body(c, k):
+            obs, state = c
+            a = jax.random.randint(k, (32, 3), 0, env.config.n_actions)
+            obs, state, *_ = jax.vmap(env.step)(jax.random.split(k, 32), state, a, worlds)
+            true = jax.vmap(lambda w, st: w.noise_db(st))(worlds.world, state.stations)
+            return (obs, state), (obs.agents[..., -1] * 20.0, true)
+
+        return obs.agents[..., -1] * 20.0, jax.lax.scan(body, (obs, state), jax.random.split(key, 30))[1]
+
+    first, (measured, true) = jax.device_get(walk(jax.random.PRNGKey(0)))
+    np.testing.assert_allclose(first.min(-1), 0.0, atol=1e-4)
+    assert measured.min() >= -1e-4
+    m, t = measured[10:].ravel(), true[10:].ravel()
+    assert np.corrcoef(m, t)[0, 1] > 0.9 and abs((m - t).mean()) < 3.0
+
+
 # ---------------------------------------------------------------------------------------
 # SENSE AND SEARCH
 # ---------------------------------------------------------------------------------------
