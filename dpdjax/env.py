@@ -17,6 +17,8 @@
   station also sees every station's features and the DPD estimate of the emitter from all
   signals: a whole-map grid search at reset, then warm-started Newton steps each step.
   Nothing in the observations is computed from the true emitter or the noise field.
+  Options for maps never seen (the ``general`` presets): ``share_estimate`` broadcasts the
+  central estimate to every station, ``measured_rise`` adds each station's measured noise rise.
 * Location systems (``EnvConfig.system``, docs/design.md section 4b): "dpd" (the paper's: known
   waveform and transmit time), "dpd_unknown_t0" (a fresh unknown transmit time at every
   interception; the central station estimates position and t0 jointly) and "aoa" (bearings
@@ -192,9 +194,10 @@ class Observation:
     Attributes:
       agents: [L, F] per-station features: x/h, y/h (h = half extent), t/t_max, received SNR
         estimate (dB/20), direction-cosine estimate, cos and sin of the array axis; with
-        ``share_estimate``, then (estimate - station) / h (F = 9).
+        ``share_estimate``, then (estimate - station) / h; with ``measured_rise``, then the
+        measured noise rise / 20 (F = 7 + 2 share_estimate + measured_rise).
       central: [L*F + 2] the central station's input: all stations' features and the DPD
-        estimate / h; with ``measured_rise``, then the measured noise rise / 20.
+        estimate / h.
     """
 
     agents: Array

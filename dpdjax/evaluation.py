@@ -121,11 +121,10 @@ def summarize(greedy: Trajectory, random: Trajectory) -> dict:
     )
 
 
-# The baselines ``evaluate_run_dir`` runs beside the policy (a smaller budget than the
-# experiments' SuiteBudget(): the command answers in minutes on a laptop for 256 maps).
+# The baselines ``evaluate_run_dir`` runs beside the policy: a smaller budget than the
+# experiments' SuiteBudget() (64 held-out maps took 66 s on 2 cores, compile included).
 EVALUATE_BUDGET = SuiteBudget(n_starts=16, steps=200, population=64, generations=100, n_random=64)
 SENSE_AND_SEARCH = "sense and search (same starts)"
-RANDOM_POLICY = "random policy (same starts)"
 
 
 def run_sense_and_search(config: TrainConfig, worlds: World, key: jax.Array, *, fast_compile: bool = False):
