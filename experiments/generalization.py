@@ -1,7 +1,7 @@
 """Generalization: trained agents and every baseline on held-out maps none of them trained on.
 
     python -m experiments.generalization --preset {quick,paper} --out DIR [--runs RUNS] [--cache CACHE]
-        [--seeds 0 1 2]
+        [--seeds 0 1 2] [--compare RUN_DIR ...]
 
 Maps: ``n_static`` held-out maps of the training preset's distribution (paper: 256 maps of the
 ``general`` preset, random low-SNR regions, three of them cutting the ring of best positions,
@@ -23,8 +23,11 @@ Per method: the mean final bound, the ratio to the per-map oracle (mean, standar
 maps, median, 90th percentile), the fraction of final stations in low-SNR regions, and the
 difference of its ratio to the agents' with messages paired by map (mean, standard error, p).
 Agents' numbers average the seeds on each map. Messages vs naive: Welch's test with seeds as
-the unit (each seed's mean ratio over the maps). The issue's targets (ratio <= 1.10; below
-every baseline by more than twice the paired standard error) are evaluated in ``targets``.
+the unit (each seed's mean ratio over the maps). The targets (mean ratio <= 1.10; below every
+baseline by more than twice the paired standard error) are evaluated in ``targets``.
+``--compare`` scores other trained run directories (the same station count; e.g. an earlier
+version of the preset) on the same maps: each run's mean ratio, and Welch's test of the group
+against the agents with messages, runs and seeds as the unit (``compared``).
 
 Writes DIR/generalization.{json,md}, DIR/generalization.png (the ratio distributions) and
 DIR/generalization_maps.png (six held-out maps: agents' and sense and search's trajectories,
@@ -45,13 +48,15 @@ import numpy as np
 
 from dpdjax.baselines.suite import SuiteBudget, SuiteResult, run_suite
 from dpdjax.cliutil import run_command
+from dpdjax.config import config_to_dict
+from dpdjax.errors import UsageError
 from dpdjax.evaluation import ORACLE, heldout_worlds, run_sense_and_search
 from dpdjax.plotting import new_figure, plot_map
 from dpdjax.runio import jsonable
 from experiments import cli, stats
 from experiments.presets import ExperimentPreset
 from experiments.rollouts import evaluate_run
-from experiments.runs import VARIANT_LABELS
+from experiments.runs import VARIANT_LABELS, load_trained
 
 NAME = "generalization"
 AGENTS, NAIVE = VARIANT_LABELS["comm"], VARIANT_LABELS["naive"]
@@ -129,11 +134,24 @@ def table(result: dict) -> str:
               f"({'significant' if w['significant'] else 'not significant'}, {w['n_a']} + {w['n_b']} seeds); "
               f"per seed with messages {np.round(result['per_seed_ratio'][AGENTS], 3).tolist()}, "
               f"naive {np.round(result['per_seed_ratio'][NAIVE], 3).tolist()}",
+              *compared_lines(result),
               f"- target mean ratio <= {TARGET_RATIO}: {'met' if t['ratio_met'] else 'not met'} "
               f"({rows[AGENTS]['ratio_mean']:.3f})",
               "- target below every baseline by more than twice the paired s.e.: "
               + ("met" if t["below_every_baseline"] else "not met; not below: " + ", ".join(t["not_below"]))]
     return "\n".join(lines) + "\n"
+
+
+def compared_lines(result: dict) -> list:
+    c = result.get("compared")
+    if not c:
+        return []
+    w = c["minus_agents"]
+    p = "n/a" if w["p"] is None else f"{w['p']:.3g}"
+    runs = "; ".join(f"{d}: {r['ratio_mean']:.3f}" for d, r in c["runs"].items())
+    return [f"- compared runs ({runs}) minus agents with messages, runs as the unit: "
+            f"{w['difference']:+.3f} ± {w['standard_error']:.3f}, Welch p = {p} "
+            f"({'significant' if w['significant'] else 'not significant'}, {w['n_a']} + {w['n_b']})"]
 
 
 def plot_ratios(path: Path, result: dict) -> None:
@@ -168,7 +186,9 @@ def plot_maps(path: Path, maps, agents_st: np.ndarray, search_st: np.ndarray, or
 
 
 def main(argv=None) -> dict:
-    setup = cli.parse(__doc__.split("\n\n")[0], argv, seeds=True, presets=GENERALIZATION_PRESETS)
+    setup = cli.parse(__doc__.split("\n\n")[0], argv, seeds=True, presets=GENERALIZATION_PRESETS,
+                      extra=lambda p: p.add_argument("--compare", nargs="+", default=[], metavar="RUN_DIR",
+                                                     help="other run directories to score on the same maps"))
     preset, out = setup.preset, setup.out
     t0 = time.perf_counter()
     runs = {AGENTS: setup.trained("comm"), NAIVE: setup.trained("naive")}
@@ -192,6 +212,17 @@ def main(argv=None) -> dict:
         per_seed_ratio[label] = (finals / oracle).mean(1).tolist()
         per_map[label] = finals.mean(0)
         low[label] = np.mean(lows, 0)
+    compared = {}
+    for d in setup.args.compare:
+        r = load_trained(Path(d), "comm")
+        if r.config.env.n_stations != train.env.n_stations:
+            raise UsageError(f"compare: {d} has {r.config.env.n_stations} stations, the maps are scored for "
+                             f"{train.env.n_stations}")
+        greedy, _, _, _ = evaluate_run(preset, r, maps, key)
+        ratio = np.asarray(greedy.bounds[-1], np.float64) / oracle
+        compared[d] = dict(seed=r.seed, ratio_mean=float(ratio.mean()), ratio_se=stats.standard_error(ratio),
+                           ratio_median=float(np.median(ratio)), final_bound_m=float(np.asarray(greedy.bounds[-1]).mean()),
+                           in_low_snr=float(np.asarray(greedy.in_low_snr[-1]).mean()), config=config_to_dict(r.config))
     ss = run_sense_and_search(train, maps, key, fast_compile=preset.fast_compile)
     per_map[SEARCH] = np.asarray(ss.bounds[-1], np.float64)
     low[SEARCH] = np.asarray(ss.in_low_snr[-1], np.float64).mean(-1)
@@ -213,6 +244,8 @@ def main(argv=None) -> dict:
                   methods=methods, oracle_bound_m=oracle.tolist(), per_seed_ratio=per_seed_ratio,
                   messages_vs_naive=stats.welch(per_seed_ratio[AGENTS], per_seed_ratio[NAIVE]), targets=targets,
                   runs={k: [r.source for r in v] for k, v in runs.items()},
+                  compared=dict(runs=compared, minus_agents=stats.welch([c["ratio_mean"] for c in compared.values()],
+                                                                        per_seed_ratio[AGENTS])) if compared else None,
                   suite_wall_s={m: dict(compile=suite[m].compile_s, run=suite[m].run_s) for m in MODEL_METHODS})
     plot_ratios(out / f"{NAME}.png", result)
     plot_maps(out / f"{NAME}_maps.png", maps, trajectories[AGENTS], trajectories[SEARCH],

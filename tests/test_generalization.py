@@ -4,12 +4,20 @@ the model-based baselines on held-out maps, one table with statistics paired by 
 import json
 
 import numpy as np
+import pytest
 
 from experiments import generalization as g
 
 
-def test_quick_preset_scores_every_method_on_heldout_maps(tmp_path):
-    r = g.main(["--preset", "quick", "--out", str(tmp_path)])
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """One cache of trained quick generalists and baselines for the file's tests."""
+    return tmp_path_factory.mktemp("cache")
+
+
+def test_quick_preset_scores_every_method_on_heldout_maps(tmp_path, cache):
+    r = g.main(["--preset", "quick", "--out", str(tmp_path), "--cache", str(cache)])
+    assert r["compared"] is None
     methods = r["methods"]
     assert set(methods) == {g.AGENTS, g.NAIVE, g.SEARCH, g.RANDOM_POLICY, *g.MODEL_METHODS}
     n = g.GENERALIZATION_PRESETS["quick"].n_static
@@ -34,4 +42,18 @@ def test_quick_preset_scores_every_method_on_heldout_maps(tmp_path):
     assert "Welch p" in md and "sense and search" in md
     for f in ("generalization.png", "generalization_maps.png"):
         assert (tmp_path / f).stat().st_size > 10_000
-    assert list((tmp_path / "cache").glob("suite-*.npz"))  # the baselines' cache
+    assert list(cache.glob("suite-*.npz"))  # the baselines' cache
+
+
+def test_compare_scores_other_runs_on_the_same_maps(tmp_path, cache):
+    """--compare: another run directory scored on the same held-out maps (the trainings and
+    the baselines come from the cache of a first call), with Welch's test against the agents."""
+    from dpdjax.cli import train_main
+    run = tmp_path / "other"
+    assert train_main(["--preset", "test", "--out", str(run), "--no-progress"]) == 0
+    r = g.main(["--preset", "quick", "--out", str(tmp_path / "a"), "--cache", str(cache),
+                "--compare", str(run)])
+    c = r["compared"]["runs"][str(run)]
+    assert c["seed"] == 0 and c["ratio_mean"] > 0 and np.isfinite(c["ratio_se"])
+    assert r["compared"]["minus_agents"]["n_a"] == 1 and r["compared"]["minus_agents"]["n_b"] == 2
+    assert "compared runs" in (tmp_path / "a" / "generalization.md").read_text()
