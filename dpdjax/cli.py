@@ -147,8 +147,8 @@ class EvaluateArgs:
     """evaluation episodes (default: the run's eval_episodes; >= 1)"""
     map: Optional[str] = None
     """a map file (.json bumps or .npz noise grid, dpdjax.maps) to evaluate on (default: the run's held-out maps)"""
-    no_baselines: bool = False
-    """skip the oracle and the baselines (faster; evaluation.json then has no oracle_bound_m / baselines)"""
+    baselines: bool = True
+    """run the oracle and the baselines beside the policy (--no-baselines: faster; evaluation.json then has no oracle_bound_m / baselines)"""
 
 
 EVALUATE_RANGES = {"step": (1, None), "episodes": (1, None)}
@@ -165,7 +165,7 @@ def evaluate_main(argv=None) -> int:
     with interruptible(), one_line_errors() as status:
         check_ranges(args, EVALUATE_RANGES)
         result = evaluate_run_dir(args.run, args.out, step=args.step, episodes=args.episodes, map_path=args.map,
-                                  baselines=not args.no_baselines)
+                                  baselines=args.baselines)
         oracle = (f", oracle {result['oracle_bound_m']:.3f} m, ratio to the oracle {result['ratio_to_oracle']:.3f}"
                   if "oracle_bound_m" in result else "")
         print(f"final bound {result['final_bound_m']:.3f} m over {result['n_episodes']} episodes "
