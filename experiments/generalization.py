@@ -156,7 +156,7 @@ def compared_lines(result: dict) -> list:
 
 def plot_ratios(path: Path, result: dict) -> None:
     names = list(result["methods"])
-    fig = new_figure(figsize=(8, 0.45 * len(names) + 1.5))
+    fig = new_figure(figsize=(9, 0.45 * len(names) + 1.5))
     ax = fig.subplots()
     ax.boxplot([result["methods"][n]["ratios"] for n in names], orientation="horizontal", whis=(10, 90), showfliers=False,
                showmeans=True, tick_labels=names)
@@ -164,7 +164,8 @@ def plot_ratios(path: Path, result: dict) -> None:
     ax.axvline(TARGET_RATIO, color="C3", lw=0.8, ls="--", label=f"target {TARGET_RATIO}")
     ax.set_xscale("log")
     ax.invert_yaxis()
-    ax.set_xlabel("final bound / per-map oracle (box: quartiles, whiskers: 10th-90th percentile, triangle: mean)")
+    ax.set_xlabel("final bound / per-map oracle (box: quartiles; whiskers: 10th-90th pct; triangle: mean)",
+                  fontsize=9)
     ax.set_title(f"{result['n_maps']} held-out maps, {result['n_stations']} stations ({result['preset']} preset)")
     ax.legend(loc="lower right", fontsize=8)
     ax.grid(True, axis="x", which="both", alpha=0.3)
