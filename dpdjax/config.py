@@ -143,6 +143,8 @@ class TrainConfig:
             bad("ring_regions", "needs random_worlds=True")
         if not isinstance(self.env, EnvConfig):
             bad("env", f"must be an EnvConfig, got {type(self.env).__name__}")
+        if self.random_worlds and self.env.n_emitters > 1:
+            bad("random_worlds", f"draws maps with one emitter, got env.n_emitters = {self.env.n_emitters}")
 
     @property
     def env_steps_per_update(self) -> int:
@@ -228,6 +230,19 @@ PRESETS["general_quick"] = Preset(
     "general_quick", dataclasses.replace(PRESETS["quick"].config, env=dataclasses.replace(
         PRESETS["quick"].config.env, share_estimate=True, measured_rise=True).fast(), random_worlds=True, random_emitter=True,
         ring_regions=3), description="the generalization experiment's quick preset: a tiny configuration for tests")
+
+
+# Several emitters (paper eqs. 1-14 with H = 2): the paper's stations, moves and learner with
+# one more station and the default map's second emitter 3.5 km east of the first
+# (World.default(2)); the reward is -mean_h log10 B_h (EnvConfig.emitter_reward).
+_H2_ENV = dict(n_stations=4, n_emitters=2)
+PRESETS["paper_h2"] = Preset(
+    "paper_h2", dataclasses.replace(_paper_config(), env=dataclasses.replace(_paper_config().env, **_H2_ENV)),
+    _PAPER_HPARAMS, description="two emitters and four stations on the paper's map")
+PRESETS["h2_quick"] = Preset(
+    "h2_quick", dataclasses.replace(PRESETS["quick"].config, env=dataclasses.replace(PRESETS["quick"].config.env,
+                                                                                      **_H2_ENV)),
+    description="the multi-emitter experiment's quick preset: a tiny configuration for tests")
 
 
 def get_preset(name: str) -> Preset:

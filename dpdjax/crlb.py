@@ -383,6 +383,25 @@ def error_bounds_multi(ms: MultiScenario) -> Array:
     return _block_bounds(fisher_information_multi(ms))
 
 
+EMITTER_REWARDS = ("mean", "worst")  # how several emitters' bounds make one objective
+
+
+def combine_bounds(bounds: Array, objective: str = "mean", cap: float | None = None) -> Array:
+    """One bound from several emitters' bounds [..., H] m (each capped at ``cap`` first).  -> [...] m.
+
+    "mean": the geometric mean 10^(mean_h log10 B_h), so -log10 of it is the mean per-emitter
+    reward -mean_h log10 B_h; "worst": max_h B_h (the reward -max_h log10 B_h). For H = 1 both
+    are the bound itself. Minimising either over the geometry is the several-emitter objective
+    of the environment and of the geometry baselines (docs/design.md section 6).
+    """
+    if objective not in EMITTER_REWARDS:
+        raise ValueError(f"emitter_reward: must be one of {EMITTER_REWARDS}, got {objective!r}")
+    b = bounds if cap is None else jnp.minimum(bounds, cap)
+    if objective == "worst":
+        return jnp.max(b, axis=-1)
+    return 10.0 ** jnp.mean(jnp.log10(b), axis=-1)
+
+
 @jax.jit
 def decoupled_fisher_information(ms: MultiScenario) -> Array:
     """Fisher information of each p_h from its own eq. 12 column u_h alone.  -> [H, 2, 2] 1/m^2.

@@ -24,6 +24,15 @@
   interception; the central station estimates position and t0 jointly) and "aoa" (bearings
   only: each station sees an unknown Gaussian waveform and keeps only its sample covariance).
   The observations have the same fields in every system; the reward's bound is the system's.
+* Several emitters (``EnvConfig.n_emitters`` = H >= 2, the paper's eqs. 1-14 with H
+  transmitters; docs/design.md section 6): the world's H emitters (``World.with_emitters``)
+  transmit known waveforms at once; each station's SNR and bearing features are per emitter
+  (from its own eq. 12 column u_h), the central station locates every emitter at reset (a
+  whole-map search per emitter, then joint Newton steps, :func:`dpdjax.estimator.estimate_multi`),
+  tracks each from its own u_h (:func:`dpdjax.estimator.refine_each`) and sees all H
+  estimates, and the bound B_t is the per-emitter bounds combined by ``emitter_reward``
+  (:func:`dpdjax.crlb.combine_bounds`): "mean" gives r_t = -mean_h log10 B_h, "worst"
+  r_t = -max_h log10 B_h.
 * Reward (eq. 27, scalarised): r_t = -log10(B_t / 1 m), B_t = sqrt(trace CRLB) of the geometry
   after the move at the true emitter (the ``system``'s bound), capped at ``bound_cap``. The log makes a 10x better
   bound worth +1 wherever it happens, so early (far, tens of metres) and late (near, ~1 m)
@@ -41,15 +50,16 @@ import jax.numpy as jnp
 from flax import struct
 
 import dpdjax.systems as systems
-from dpdjax.crlb import error_bound
-from dpdjax.estimator import DERIVATIVES, bearing_cosine, estimate_from_statistic, refine
+from dpdjax.crlb import EMITTER_REWARDS, combine_bounds, error_bound, error_bounds_multi
+from dpdjax.estimator import (DERIVATIVES, bearing_cosine, estimate_from_statistic, estimate_multi_from_statistic,
+                              refine, refine_each)
 from dpdjax.fastmath import check_trig
-from dpdjax.physics import Scenario, World, sample_statistic
+from dpdjax.physics import MultiScenario, Scenario, World, effective_energy, sample_statistic, sample_statistic_multi
 
 Array = jax.Array
 
-N_AGENT_FEATURES = 7
-N_SHARED_FEATURES = 2  # (estimate - station) / h with ``share_estimate``
+N_AGENT_FEATURES = 7  # with one emitter: 5 + 2 per emitter (its SNR and bearing cosine)
+N_SHARED_FEATURES = 2  # per emitter: (estimate - station) / h with ``share_estimate``
 # The environment's fast path: polynomial phase factors and the closed-form Newton step
 # (benchmarks/breakdown.py times each against the reference; tests/test_fast_kernels.py compares).
 FAST_KERNELS = dict(trig="polynomial", tracker_derivatives="closed_form", materialize=True)
@@ -90,6 +100,13 @@ class EnvConfig:
         (``EnvState.clear_level``) minus its own, SNR_dB + 20 log10(distance to the estimate),
         which is the same everywhere outside low-SNR regions (one more feature; what the
         sense-and-search rule computes, :mod:`dpdjax.baselines.adaptive`).
+      n_emitters: H, the emitters the world holds (``World.n_emitters``; module docstring).
+        H >= 2 needs ``system="dpd"`` and no ``measured_rise``; ``trig`` and
+        ``tracker_derivatives`` then select the per-emitter tracker's kernels
+        (:func:`dpdjax.estimator.refine_each`).
+      emitter_reward: how the H per-emitter bounds make the reward's bound
+        (:func:`dpdjax.crlb.combine_bounds`): "mean" (default, r = -mean_h log10 B_h) or
+        "worst" (r = -max_h log10 B_h). No effect for H = 1.
 
     ``EnvConfig().fast()`` is the same environment with the fast kernels
     (:data:`FAST_KERNELS`): the same model and observations to rounding, not the same bits.
@@ -111,6 +128,8 @@ class EnvConfig:
     system: str = "dpd"
     share_estimate: bool = False
     measured_rise: bool = False
+    n_emitters: int = 1
+    emitter_reward: str = "mean"
 
     def __post_init__(self):
         def bad(field, msg):
@@ -142,6 +161,14 @@ class EnvConfig:
         for name in ("share_estimate", "measured_rise"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, f"must be True or False, got {getattr(self, name)!r}")
+        if not (isinstance(self.n_emitters, int) and not isinstance(self.n_emitters, bool) and self.n_emitters >= 1):
+            bad("n_emitters", f"must be an integer >= 1, got {self.n_emitters!r}")
+        if self.emitter_reward not in EMITTER_REWARDS:
+            bad("emitter_reward", f"must be one of {EMITTER_REWARDS}, got {self.emitter_reward!r}")
+        if self.n_emitters > 1 and self.system != "dpd":
+            bad("system", f"several emitters (n_emitters = {self.n_emitters}) need system 'dpd', got {self.system!r}")
+        if self.n_emitters > 1 and self.measured_rise:
+            bad("measured_rise", f"is for one emitter, got n_emitters = {self.n_emitters}")
 
     def fast(self) -> "EnvConfig":
         """This configuration with the fast kernels (:data:`FAST_KERNELS`)."""
@@ -153,11 +180,13 @@ class EnvConfig:
 
     @property
     def agent_obs_size(self) -> int:
-        return N_AGENT_FEATURES + (N_SHARED_FEATURES if self.share_estimate else 0) + int(self.measured_rise)
+        H = self.n_emitters
+        return (N_AGENT_FEATURES + 2 * (H - 1) + (N_SHARED_FEATURES * H if self.share_estimate else 0)
+                + int(self.measured_rise))
 
     @property
     def central_obs_size(self) -> int:
-        return self.n_stations * self.agent_obs_size + 2
+        return self.n_stations * self.agent_obs_size + 2 * self.n_emitters
 
 
 @struct.dataclass
@@ -173,9 +202,10 @@ class EnvState:
 
     Attributes:
       stations: [L, 2] m.
-      estimate: [2] m, the central station's current DPD estimate.
+      estimate: [2] m, the central station's current DPD estimate ([H, 2] with H emitters).
       t: [] int32, steps taken.
-      bound: [] m, error bound of the current geometry.
+      bound: [] m, error bound of the current geometry (H emitters: the combined bound,
+        :func:`dpdjax.crlb.combine_bounds`).
       clear_level: [] dB, with ``measured_rise``: the largest free-space-corrected SNR measured
         so far (None otherwise).
     """
@@ -195,9 +225,11 @@ class Observation:
       agents: [L, F] per-station features: x/h, y/h (h = half extent), t/t_max, received SNR
         estimate (dB/20), direction-cosine estimate, cos and sin of the array axis; with
         ``share_estimate``, then (estimate - station) / h; with ``measured_rise``, then the
-        measured noise rise / 20 (F = 7 + 2 share_estimate + measured_rise).
-      central: [L*F + 2] the central station's input: all stations' features and the DPD
-        estimate / h.
+        measured noise rise / 20 (F = 7 + 2 share_estimate + measured_rise). With H emitters
+        the SNR and the direction cosine are per emitter (H columns each) and the shared
+        estimates are 2H columns (F = 5 + 2H + 2H share_estimate).
+      central: [L*F + 2H] the central station's input: all stations' features and the DPD
+        estimates / h (emitter-major).
     """
 
     agents: Array
@@ -239,6 +271,29 @@ def known_scenario(world: World, stations: Array, noise_hat: Array, unknown: flo
                     noise_var=noise_hat, carrier_hz=world.carrier_hz, n_elements=world.n_elements)
 
 
+def known_multi_scenario(world: World, stations: Array, noise_hat: Array,
+                         unknown: float = float("nan")) -> MultiScenario:
+    """:func:`known_scenario` for H emitters: their waveforms are known, their positions and the
+    gains [L, H] are not (``unknown``, NaN by default)."""
+    L, H = stations.shape[0], world.n_emitters
+    return MultiScenario(stations=stations, array_angles=world.array_angles(stations),
+                         emitters=jnp.full((H, 2), unknown, stations.dtype), freqs=world.freqs,
+                         waveforms=world.waveforms, gains=jnp.full((L, H), unknown, world.waveform.dtype),
+                         noise_var=noise_hat, carrier_hz=world.carrier_hz, n_elements=world.n_elements)
+
+
+def multi_agent_features(u: Array, known: MultiScenario, t: Array, *, t_max: int, half_extent: float) -> Array:
+    """:func:`agent_features` for H emitters from each station's eq. 12 columns u [H,L,J,M]: the
+    received SNR and the direction cosine per emitter, from u_h, whose noise is
+    sigma_l^2 / E_hj (:func:`dpdjax.physics.effective_energy`).  [L, 5 + 2H]."""
+    e = effective_energy(known.waveforms).astype(known.noise_var.dtype)  # [H, J]
+    s = jnp.sum(jnp.abs(known.waveforms) ** 2, axis=-1)  # [H, J]
+    sig = jnp.mean(jnp.abs(u) ** 2 - known.noise_var[None, :, None, None] / e[:, None, :, None], axis=(2, 3))
+    snr = sig * jnp.mean(s, axis=-1)[:, None] / known.n_snapshots / known.noise_var[None]  # [H, L]
+    cos_hat = jax.vmap(lambda uh: bearing_cosine(uh, known))(u)  # [H, L]
+    return station_features(known, t, snr.T, cos_hat.T, t_max=t_max, half_extent=half_extent)
+
+
 def agent_features(u: Array, known: Scenario, t: Array, *, t_max: int, half_extent: float) -> Array:
     """Per-station features from each station's own statistic u [L,J,M] and knowledge.  [L, F]."""
     s_j = jnp.sum(jnp.abs(known.waveform) ** 2, axis=-1)
@@ -258,15 +313,16 @@ def aoa_agent_features(cov: Array, known: Scenario, t: Array, *, t_max: int, hal
 def station_features(known: Scenario, t: Array, snr: Array, cos_hat: Array, *, t_max: int,
                      half_extent: float) -> Array:
     """Assemble the per-station features (see :class:`Observation`) from each station's received
-    SNR estimate snr [L] (linear, per element per snapshot) and direction cosine cos_hat [L].  [L, F]."""
+    SNR estimate snr [L] (linear, per element per snapshot) and direction cosine cos_hat [L]
+    ([L, H] each with H emitters).  [L, F]."""
     snr_db = 10 * jnp.log10(jnp.maximum(snr, 1e-3))
     L = known.stations.shape[0]
     ang = known.array_angles
     return jnp.concatenate([
         known.stations / half_extent,
         jnp.full((L, 1), t / t_max, known.stations.dtype),
-        (snr_db / 20.0)[:, None],
-        cos_hat[:, None],
+        (snr_db / 20.0).reshape(L, -1),
+        cos_hat.reshape(L, -1),
         jnp.cos(ang)[:, None],
         jnp.sin(ang)[:, None],
     ], axis=-1)
@@ -292,12 +348,21 @@ class LocationEnv:
 
     def __init__(self, config: EnvConfig = EnvConfig()):
         self.config = config
+        self._multi = config.n_emitters > 1
         self._moves = action_displacements(config)
         self._bound = (error_bound if config.system == "dpd"
                        else lambda scenario: systems.error_bound(scenario, config.system))
 
     def default_params(self) -> EnvParams:
-        return EnvParams(world=World.default())
+        return EnvParams(world=World.default(self.config.n_emitters))
+
+    def truth(self, world: World, stations: Array) -> Scenario | MultiScenario:
+        """The true scenario of stations [L, 2] m: a :class:`Scenario`, or with H emitters a
+        :class:`MultiScenario` (checks that the world holds ``n_emitters``)."""
+        if world.n_emitters != self.config.n_emitters:
+            raise ValueError(f"n_emitters: the environment is configured for {self.config.n_emitters} "
+                             f"emitter(s), the world holds {world.n_emitters}")
+        return world.multi_scenario(stations) if self._multi else world.scenario(stations)
 
     # -- pieces ------------------------------------------------------------------------
     def sample_starts(self, key: Array, world: World) -> Array:
@@ -321,8 +386,11 @@ class LocationEnv:
         """r = -log10(min(bound, cap) / 1 m)."""
         return -jnp.log10(jnp.minimum(bound, self.config.bound_cap))
 
-    def bound(self, truth: Scenario) -> Array:
-        """The error bound of the true scenario under the configured system, m.  []."""
+    def bound(self, truth: Scenario | MultiScenario) -> Array:
+        """The error bound of the true scenario under the configured system, m.  [] (H emitters:
+        their bounds, each capped at ``bound_cap``, combined by ``emitter_reward``)."""
+        if self._multi:
+            return combine_bounds(error_bounds_multi(truth), self.config.emitter_reward, self.config.bound_cap)
         return self._bound(truth)
 
     def sense(self, key: Array, world: World, truth: Scenario) -> Tuple[Array, Scenario]:
@@ -335,6 +403,10 @@ class LocationEnv:
         covariances [L, M, M] (:func:`dpdjax.systems.sample_covariance_aoa`), the noise from
         their smallest eigenvalues."""
         system, trig = self.config.system, self.config.trig
+        if self._multi:
+            draw = lambda: sample_statistic_multi(key, truth)
+            data, noise_hat = materialized(draw) if self.config.materialize else draw()
+            return data, known_multi_scenario(world, truth.stations, noise_hat)
         if system == "aoa":
             def draw():
                 cov = systems.sample_covariance_aoa(key, truth)
@@ -356,6 +428,9 @@ class LocationEnv:
         ``reset_resolution``, then ``reset_refine`` Newton steps) with the system's estimator.  [2] m."""
         h, c = world.half_extent, self.config
         bounds = ((-h, h), (-h, h))
+        if self._multi:  # every emitter from its own u_h, then all jointly: [H, 2]
+            return estimate_multi_from_statistic(data, known, bounds=bounds, resolution=c.reset_resolution,
+                                                 n_refine=c.reset_refine, n_joint=c.reset_refine)
         if c.system == "dpd_unknown_t0":
             return systems.estimate_unknown_t0(data, known, bounds=bounds, resolution=c.reset_resolution,
                                                n_refine=c.reset_refine)[0]
@@ -370,7 +445,10 @@ class LocationEnv:
         estimate [2] m with the system's likelihood (kept if the step fails)."""
         h, c = world.half_extent, self.config
         bounds = ((-h, h), (-h, h))
-        if c.system == "dpd_unknown_t0":
+        if self._multi:
+            new = refine_each(u, known, estimate, radius=200.0, n_iter=c.n_track, bounds=bounds,
+                              derivatives=c.tracker_derivatives, trig=c.trig)
+        elif c.system == "dpd_unknown_t0":
             new = systems.track_unknown_t0(u, known, estimate, bounds=bounds, n_iter=c.n_track)
         elif c.system == "aoa":
             new = systems.track_aoa(u, known, estimate, bounds=bounds, n_iter=c.n_track)
@@ -380,7 +458,8 @@ class LocationEnv:
         return jnp.where(jnp.all(jnp.isfinite(new)), new, estimate)
 
     def _features(self, u: Array, known: Scenario, t: Array, world: World) -> Array:
-        features = aoa_agent_features if self.config.system == "aoa" else agent_features
+        features = (multi_agent_features if self._multi else
+                    aoa_agent_features if self.config.system == "aoa" else agent_features)
         return features(u, known, t, t_max=self.config.t_max, half_extent=world.half_extent)
 
     def clear_level(self, u: Array, known: Scenario, t: Array, estimate: Array, world: World,
@@ -400,13 +479,15 @@ class LocationEnv:
         feats = self._features(u, known, t, world)
         extra = []
         if self.config.share_estimate:
-            extra.append((estimate - known.stations) / world.half_extent)
+            rel = (estimate[None] - known.stations[:, None]).reshape(known.stations.shape[0], -1) if self._multi \
+                else estimate - known.stations
+            extra.append(rel / world.half_extent)
         if self.config.measured_rise:
             level = self.clear_level(u, known, t, estimate, world, clear_level)
             extra.append(((level - _corrected_snr(feats, known, estimate)) / 20.0)[:, None])
         if extra:
             feats = jnp.concatenate([feats, *extra], axis=-1)
-        central = jnp.concatenate([feats.ravel(), estimate / world.half_extent])
+        central = jnp.concatenate([feats.ravel(), estimate.ravel() / world.half_extent])
         return Observation(agents=feats, central=central)
 
     # -- API ---------------------------------------------------------------------------
@@ -414,7 +495,7 @@ class LocationEnv:
         world = params.world
         k_start, k_sense = jax.random.split(key)
         stations = self.sample_starts(k_start, world)
-        truth = world.scenario(stations)  # built once: signals and reward share it
+        truth = self.truth(world, stations)  # built once: signals and reward share it
         u, known = self.sense(k_sense, world, truth)
         estimate = self.locate(u, known, world)
         t = jnp.zeros((), jnp.int32)
@@ -426,7 +507,7 @@ class LocationEnv:
              ) -> Tuple[Observation, EnvState, Array, Array, Dict[str, Array]]:
         world = params.world
         stations = self.move(state.stations, actions, world)
-        truth = world.scenario(stations)
+        truth = self.truth(world, stations)
         u, known = self.sense(key, world, truth)
         estimate = self.track(u, known, state.estimate, world)
         t = state.t + 1
@@ -435,11 +516,15 @@ class LocationEnv:
                              clear_level=self.clear_level(u, known, t, estimate, world, state.clear_level))
         obs = self.observe(u, known, t, estimate, world, state.clear_level)
         done = t >= self.config.t_max
+        error = (jnp.mean(jnp.linalg.norm(estimate - world.emitters, axis=-1)) if self._multi  # mean over emitters
+                 else jnp.linalg.norm(estimate - world.emitter))
         info = {
             "bound": bound,
-            "estimate_error": jnp.linalg.norm(estimate - world.emitter),
+            "estimate_error": error,
             "in_low_snr": world.in_low_snr(stations),
         }
+        if self._multi:
+            info["emitter_bounds"] = error_bounds_multi(truth)  # [H] m
         return obs, new_state, self.reward(bound), done, info
 
 

@@ -472,6 +472,22 @@ def estimate_each_from_statistic(u: Array, ms: MultiScenario, *, bounds: Bounds,
     return jax.vmap(one)(y)
 
 
+def refine_each(u: Array, ms: MultiScenario, p0: Array, *, radius: float = DEFAULT_RESOLUTION,
+                n_iter: int = DEFAULT_N_REFINE, bounds: Bounds | None = None, derivatives: str = "autodiff",
+                trig: str = "xla") -> Array:
+    """Eq. 14 refinement of each emitter from its own column u_h, warm-started at p0 [H, 2] m.  -> [H, 2] m.
+
+    :func:`refine` on the weighted statistic E_hj u_h / sigma_l (the Newton stage of
+    :func:`estimate_each_from_statistic`), vmapped over h; ``derivatives`` and ``trig`` as there.
+    Cheaper than :func:`refine_joint` (2 x 2 Newton systems, the closed-form derivatives
+    available), and asymptotically efficient for the decoupled model of each u_h
+    (:func:`dpdjax.crlb.decoupled_fisher_information`). The environment's tracker.
+    """
+    y = _weighted_statistic_multi(u, ms)
+    return jax.vmap(lambda yh, p: _refine_weighted(yh, ms, p, radius=radius, n_iter=n_iter, bounds=bounds,
+                                                   derivatives=derivatives, trig=trig))(y, p0)
+
+
 def _joint_terms(y: Array, gram: Array, ms: MultiScenario, emitters: Array) -> Tuple[Array, Array]:
     """c [L, H] and T [L, H, H] of the concentrated joint likelihood at candidate emitters [H, 2]."""
     r, steer_conj = _ranges_and_steering(ms, emitters)  # [H, L], [H, L, M]

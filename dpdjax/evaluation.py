@@ -57,7 +57,7 @@ def eval_env_params(config: TrainConfig) -> EnvParams:
     (``random_worlds``) ``eval_episodes`` held-out maps (:func:`heldout_worlds`)."""
     if config.random_worlds:
         return EnvParams(world=heldout_worlds(config.eval_episodes, **config.map_kwargs))
-    return broadcast_world(World.default(), config.eval_episodes)
+    return broadcast_world(World.default(config.env.n_emitters), config.eval_episodes)
 
 
 def evaluate(config: TrainConfig, params, env_params: EnvParams | None = None,

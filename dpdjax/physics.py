@@ -346,6 +346,15 @@ def _polar_regions(rows):
 
 _DEFAULT_REGIONS = _polar_regions(_DEFAULT_REGIONS_POLAR)
 
+# Several emitters on the default map (``World.default(n_emitters)``, docs/design.md section 2):
+# the paper's emitter at the centre, then (3.5 km, 0) east of it, then (-1.5 km, -3.5 km) to the
+# south-west, each 3.5-4 km from the others, so one station cannot sit near two of them and the
+# geometry for one emitter is poor for another. Their known waveforms correlate at 0.5 in every
+# bin (eq. 12's Z_vv(j)^-1 then matters), the first keeping the single-emitter waveform.
+DEFAULT_EXTRA_EMITTERS = ((3500.0, 0.0), (-1500.0, -3500.0))
+DEFAULT_EMITTER_CORRELATION = 0.5
+MAX_DEFAULT_EMITTERS = 1 + len(DEFAULT_EXTRA_EMITTERS)
+
 
 @struct.dataclass
 class World:
@@ -370,6 +379,10 @@ class World:
       noise_grid: None, or [ny, nx] dB: a noise rise sampled on a regular grid of nodes covering
         the map (row j at y = -h + 2h j / (ny - 1), column i at x = -h + 2h i / (nx - 1)),
         interpolated bilinearly and added to the bumps (a user's map, :meth:`from_file`).
+      extra_emitters: None (one emitter, the paper's section 4), or [H-1, 2] m: further emitters
+        (:meth:`with_emitters`; :attr:`emitters` lists all H, ``emitter`` first). Each has its
+        own forbidden disc; the noise field is shared.
+      extra_waveforms: None, or [H-1, J, K] complex: their known waveforms (:attr:`waveforms`).
       extent, forbidden_radius, ref_distance: static floats, m.
       carrier_hz: static float; n_elements: static int.
 
@@ -389,6 +402,8 @@ class World:
     waveform: Array
     snr_db: Array
     noise_grid: Array | None = None
+    extra_emitters: Array | None = None
+    extra_waveforms: Array | None = None
     extent: float = struct.field(pytree_node=False, default=10_000.0)
     forbidden_radius: float = struct.field(pytree_node=False, default=1_000.0)
     ref_distance: float = struct.field(pytree_node=False, default=DEFAULT_REF_DISTANCE)
@@ -434,9 +449,42 @@ class World:
                    carrier_hz=float(carrier_hz), n_elements=int(n_elements))
 
     @classmethod
-    def default(cls) -> "World":
-        """The paper's environment: 10 km square, emitter at the centre, 1 km forbidden disc."""
-        return cls.create()
+    def default(cls, n_emitters: int = 1) -> "World":
+        """The paper's environment: 10 km square, emitter at the centre, 1 km forbidden disc.
+
+        ``n_emitters`` = 2 or 3 adds the documented further emitters
+        (:data:`DEFAULT_EXTRA_EMITTERS`, waveforms correlated at
+        :data:`DEFAULT_EMITTER_CORRELATION`); 1 is exactly the single-emitter world."""
+        _check(isinstance(n_emitters, int) and 1 <= n_emitters <= MAX_DEFAULT_EMITTERS, "n_emitters",
+               f"must be an integer in [1, {MAX_DEFAULT_EMITTERS}], got {n_emitters!r}")
+        if n_emitters == 1:
+            return cls.create()
+        with jax.ensure_compile_time_eval():  # concrete arrays, also when called under a trace
+            return cls.create().with_emitters(DEFAULT_EXTRA_EMITTERS[: n_emitters - 1])
+
+    def with_emitters(self, extra, *, correlation: float = DEFAULT_EMITTER_CORRELATION,
+                      waveform_seed: int = 1) -> "World":
+        """This world with further emitters ``extra`` [H-1, 2] m (concrete), H >= 2.
+
+        Their waveforms are drawn (key ``waveform_seed``) so that all H known waveforms have
+        sample correlation ``correlation`` in every bin, the first keeping ``waveform``
+        (:func:`extend_waveforms`). Every emitter must lie inside the map, and the forbidden
+        discs must not touch (centres more than 2 ``forbidden_radius`` apart), so a station
+        is pushed out of at most one of them. An empty ``extra`` gives the one-emitter world.
+        """
+        ex = np.asarray(extra, dtype=float).reshape(-1, 2)
+        if ex.shape[0] == 0:
+            return self.replace(extra_emitters=None, extra_waveforms=None)
+        _check(np.all(np.isfinite(ex)), "extra_emitters", "must be finite")
+        _check(np.all(np.abs(ex) <= self.half_extent), "extra_emitters",
+               f"must lie inside the map |x|,|y| <= {self.half_extent} m, got {ex.tolist()}")
+        allp = np.concatenate([np.asarray(self.emitter, float)[None], ex], 0)
+        sep = np.where(np.eye(len(allp), dtype=bool), np.inf, np.linalg.norm(allp[:, None] - allp[None], axis=-1))
+        _check(np.min(sep) > 2 * self.forbidden_radius, "extra_emitters",
+               f"emitters must be more than 2 forbidden_radius = {2 * self.forbidden_radius} m apart, "
+               f"closest pair {np.min(sep):.1f} m")
+        wf = extend_waveforms(self.waveform, jax.random.PRNGKey(waveform_seed), ex.shape[0], correlation)
+        return self.replace(extra_emitters=jnp.asarray(ex, dtype=jnp.asarray(self.emitter).dtype), extra_waveforms=wf)
 
     @classmethod
     def free_space(cls, **kwargs) -> "World":
@@ -459,6 +507,8 @@ class World:
         draws exactly the maps it drew before.
         """
         base = cls.default() if base is None else base
+        _check(not (random_emitter and base.extra_emitters is not None), "random_emitter",
+               "is for one emitter: a base world with several emitters keeps their positions")
         _check(isinstance(n_regions, int) and n_regions >= 1, "n_regions",
                f"must be an integer >= 1, got {n_regions!r}")
         _check(isinstance(ring_regions, int) and 0 <= ring_regions <= n_regions, "ring_regions",
@@ -507,6 +557,23 @@ class World:
         return self.extent / 2
 
     @property
+    def n_emitters(self) -> int:
+        """H, static: 1 + the number of :attr:`extra_emitters`."""
+        return 1 if self.extra_emitters is None else 1 + self.extra_emitters.shape[-2]
+
+    @property
+    def emitters(self) -> Array:
+        """Every emitter's position, ``emitter`` first.  [H, 2] m."""
+        first = self.emitter[..., None, :]
+        return first if self.extra_emitters is None else jnp.concatenate([first, self.extra_emitters], -2)
+
+    @property
+    def waveforms(self) -> Array:
+        """Every emitter's known waveform, ``waveform`` first.  [H, J, K] complex."""
+        first = self.waveform[..., None, :, :]
+        return first if self.extra_waveforms is None else jnp.concatenate([first, self.extra_waveforms], -3)
+
+    @property
     def wavelength(self) -> float:
         return SPEED_OF_LIGHT / self.carrier_hz
 
@@ -542,6 +609,12 @@ class World:
         phase = -wavenumber(self.carrier_hz) * r
         return amp * jnp.exp(1j * phase)
 
+    def emitter_gains(self, stations: Array) -> Array:
+        """Free-space gains b_lh of every station [L, 2] for every emitter, as :meth:`gains`.  [L, H] complex."""
+        r = safe_norm(stations[:, None, :] - self.emitters[None], min_norm=self.wavelength)  # [L, H]
+        amp0 = 10.0 ** (self.snr_db / 20.0) * self.ref_distance
+        return amp0 / r * jnp.exp(1j * (-wavenumber(self.carrier_hz) * r))
+
     def snr_db_at(self, points: Array) -> Array:
         """SNR per element per bin at ``points`` [..., 2], dB (for plots and observations)."""
         r = safe_norm(points - self.emitter, min_norm=self.wavelength)
@@ -559,26 +632,41 @@ class World:
                         noise_var=self.noise_var(stations), carrier_hz=self.carrier_hz,
                         n_elements=self.n_elements)
 
+    def multi_scenario(self, stations: Array, array_angles: Array | None = None) -> "MultiScenario":
+        """The :class:`MultiScenario` of every emitter for stations [L, 2] m in this world (H >= 1;
+        for H = 1 the lift of :meth:`scenario`). Differentiable in ``stations``."""
+        angles = self.array_angles(stations) if array_angles is None else array_angles
+        return MultiScenario(stations=stations, array_angles=angles, emitters=self.emitters, freqs=self.freqs,
+                             waveforms=self.waveforms, gains=self.emitter_gains(stations),
+                             noise_var=self.noise_var(stations), carrier_hz=self.carrier_hz,
+                             n_elements=self.n_elements)
+
     def feasible(self, points: Array) -> Array:
-        """Inside the map and outside the forbidden disc.  [..., 2] -> [...] bool."""
+        """Inside the map and outside every emitter's forbidden disc.  [..., 2] -> [...] bool."""
         inside = jnp.all(jnp.abs(points) <= self.half_extent, axis=-1)
         outside_disc = jnp.sum((points - self.emitter) ** 2, axis=-1) >= self.forbidden_radius ** 2
+        if self.extra_emitters is not None:
+            d2 = jnp.sum((points[..., None, :] - self.extra_emitters) ** 2, axis=-1)
+            outside_disc = outside_disc & jnp.all(d2 >= self.forbidden_radius ** 2, axis=-1)
         return inside & outside_disc
 
     def project(self, points: Array, margin: float = 0.0) -> Array:
-        """Nearest feasible point: clip to the map, then push out of the forbidden disc.
+        """Nearest feasible point: clip to the map, then push out of the forbidden disc (of each
+        emitter in turn: the discs do not touch, so a point is in at most one).
 
         points [..., 2] m -> [..., 2] m. A point at the emitter itself is pushed along +x.
         ``margin`` keeps points that far inside the feasible set.
         """
         half = self.half_extent - margin
         p = jnp.clip(points, -half, half)
-        r, e = jax.vmap(direction, in_axes=(None, 0))(self.emitter, p.reshape(-1, 2))
-        r = r.reshape(p.shape[:-1])
-        e = e.reshape(p.shape)
         r_min = self.forbidden_radius + margin
-        pushed = self.emitter + (r_min * (1 + 1e-6)) * e  # just outside, despite rounding
-        p = jnp.where((r < r_min)[..., None], pushed, p)
+        centres = [self.emitter] + ([] if self.extra_emitters is None else list(self.extra_emitters))
+        for centre in centres:
+            r, e = jax.vmap(direction, in_axes=(None, 0))(centre, p.reshape(-1, 2))
+            r = r.reshape(p.shape[:-1])
+            e = e.reshape(p.shape)
+            pushed = centre + (r_min * (1 + 1e-6)) * e  # just outside, despite rounding
+            p = jnp.where((r < r_min)[..., None], pushed, p)
         return jnp.clip(p, -self.half_extent, self.half_extent)
 
 
@@ -777,6 +865,34 @@ def correlated_waveforms(key: Array, n_emitters: int, correlation: float = 0.0,
     c = (1.0 - rho) * np.eye(H) + rho * np.ones((H, H))
     r = np.linalg.cholesky(c).T  # upper, c = r^T r (real)
     v = math.sqrt(K) * y @ jnp.asarray(r, dtype=y.dtype)  # [J, K, H]
+    return jnp.transpose(v, (2, 0, 1))
+
+
+def extend_waveforms(waveform: Array, key: Array, n_extra: int, correlation: float = 0.0) -> Array:
+    """Waveforms for ``n_extra`` further emitters beside a given one.  [H-1, J, K] complex.
+
+    With s_1 = ``waveform`` [J, K] of energy K in every bin (:func:`unit_waveform`), the H = 1 +
+    n_extra waveforms (s_1 and the returned ones) have sample correlation exactly ``correlation`` between
+    every pair in every bin, as :func:`correlated_waveforms`: per bin, Y = [s_1 / ||s_1||, Y']
+    with Y' [K, H-1] orthonormal and orthogonal to s_1 (a complex Gaussian draw from ``key``,
+    projected and orthonormalised), and (s_1, s_2, ..) = sqrt(K) Y R, R the upper Cholesky factor
+    of C = (1 - rho) I + rho 1 1^T, whose first column is e_1 (so s_1 is kept). Needs K >= H.
+    """
+    H, (J, K) = 1 + int(n_extra), waveform.shape
+    if not K >= H:
+        raise ValueError(f"n_snapshots: need K >= H = {H} for linearly independent waveforms, got {K}")
+    rho = float(correlation)
+    if not -1.0 / (H - 1) < rho < 1.0:
+        raise ValueError(f"correlation: must lie in (-1/(H-1), 1) for H = {H}, got {rho}")
+    y0 = waveform / jnp.linalg.norm(waveform, axis=-1, keepdims=True)  # [J, K]
+    kr, ki = jax.random.split(key)
+    g = (jax.random.normal(kr, (J, K, H - 1)) + 1j * jax.random.normal(ki, (J, K, H - 1))).astype(waveform.dtype)
+    g = g - y0[:, :, None] * jnp.einsum("jk,jkh->jh", jnp.conj(y0), g)[:, None, :]
+    y_rest, _ = jnp.linalg.qr(g)  # [J, K, H-1], orthonormal and orthogonal to y0 (to rounding)
+    y = jnp.concatenate([y0[:, :, None], y_rest], -1)  # [J, K, H]
+    c = (1.0 - rho) * np.eye(H) + rho * np.ones((H, H))
+    r = np.linalg.cholesky(c).T
+    v = math.sqrt(K) * y @ jnp.asarray(r[:, 1:], dtype=y.dtype)  # [J, K, H-1]
     return jnp.transpose(v, (2, 0, 1))
 
 

@@ -212,7 +212,7 @@ def sample_env_params(parts: Components, key: Array, n: int) -> EnvParams:
     if cfg.random_worlds:
         draw = lambda k: World.random(k, **cfg.map_kwargs)
         return EnvParams(world=jax.vmap(draw)(jax.random.split(key, n)))
-    return broadcast_world(World.default(), n)
+    return broadcast_world(World.default(cfg.env.n_emitters), n)
 
 
 SAMPLE, GREEDY, RANDOM = 0, 1, 2  # rollout modes

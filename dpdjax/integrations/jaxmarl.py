@@ -78,7 +78,7 @@ class JaxMARLEnv(MultiAgentEnv):
         super().__init__(num_agents=config.n_stations)
         self.config = config
         self.env = LocationEnv(config)
-        self.params = EnvParams(world=World.default() if world is None else world)
+        self.params = EnvParams(world=World.default(config.n_emitters) if world is None else world)
         self.agents = agent_names(config)
         self.central_agent = self.agents[config.central]
         D = obs_size(config)

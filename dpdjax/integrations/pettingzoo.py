@@ -75,7 +75,7 @@ class ParallelEnv(_PZParallelEnv):
         if render_mode not in (None, "ansi"):
             raise ValueError(f"render_mode: must be None or 'ansi', got {render_mode!r}")
         self.config = PRESETS["paper"].config.env if config is None else config
-        self.params = EnvParams(world=World.default() if world is None else world)
+        self.params = EnvParams(world=World.default(self.config.n_emitters) if world is None else world)
         self.render_mode = render_mode
         self.possible_agents = agent_names(self.config)
         self.agents = []
