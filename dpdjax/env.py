@@ -378,6 +378,11 @@ class LocationEnv:
         y = jnp.select([side == 0, side == 1, side == 2], [along, inward, along], -inward)
         return world.project(jnp.stack([x, y], -1))
 
+    def known(self, world: World, stations: Array, noise_hat: Array) -> Scenario | MultiScenario:
+        """What the stations know (:func:`known_scenario`; with H emitters
+        :func:`known_multi_scenario`): NaN for the emitters and the gains."""
+        return (known_multi_scenario if self._multi else known_scenario)(world, stations, noise_hat)
+
     def move(self, stations: Array, actions: Array, world: World) -> Array:
         """Apply discrete actions [L] int to stations [L, 2]; end positions made feasible."""
         return world.project(stations + self._moves[actions].astype(stations.dtype))
@@ -406,7 +411,7 @@ class LocationEnv:
         if self._multi:
             draw = lambda: sample_statistic_multi(key, truth)
             data, noise_hat = materialized(draw) if self.config.materialize else draw()
-            return data, known_multi_scenario(world, truth.stations, noise_hat)
+            return data, self.known(world, truth.stations, noise_hat)
         if system == "aoa":
             def draw():
                 cov = systems.sample_covariance_aoa(key, truth)
@@ -421,7 +426,7 @@ class LocationEnv:
         else:
             draw = lambda: sample_statistic(key, truth, trig)
         data, noise_hat = materialized(draw) if self.config.materialize else draw()
-        return data, known_scenario(world, truth.stations, noise_hat)
+        return data, self.known(world, truth.stations, noise_hat)
 
     def locate(self, data: Array, known: Scenario, world: World) -> Array:
         """The central station's whole-map estimate of the emitter at reset (grid search at

@@ -147,18 +147,23 @@ def baseline_bounds(config: TrainConfig, worlds: World, key: jax.Array, *, share
     every episode has the first episode's map, so once) and sense and search
     (:mod:`dpdjax.baselines.adaptive`) from the episodes' starts (``key``: the agents' starts
     and noise). Returns (name -> [N] final bounds in m, the map-level ones repeated per episode;
-    the oracle's geometries [N, L, 2]; sense and search's trajectories [T, N, L, 2])."""
+    the oracle's geometries [N, L, 2]; sense and search's trajectories [T, N, L, 2]). With several
+    emitters the suite minimises the environment's ``emitter_reward`` objective and there is no
+    sense and search (a one-emitter rule; its trajectories are then None)."""
     n = jax.tree.leaves(worlds)[0].shape[0]
-    ss = run_sense_and_search(config, worlds, key, fast_compile=fast_compile)
+    multi = config.env.n_emitters > 1
+    ss = None if multi else run_sense_and_search(config, worlds, key, fast_compile=fast_compile)
     maps = jax.tree.map(lambda x: x[:1], worlds) if shared_map else worlds
-    suite = run_suite(maps, config.env.n_stations, budget, fast_compile=fast_compile)
+    suite = run_suite(maps, config.env.n_stations, budget, fast_compile=fast_compile,
+                      objective=config.env.emitter_reward)
     per_map = {name: np.asarray(r.bound_true, np.float64).reshape(r.bound_true.shape[0], -1).mean(1)
                for name, r in suite.items()}
     out = {name: np.broadcast_to(v, (n,)) if shared_map else v for name, v in per_map.items()}
-    out[SENSE_AND_SEARCH] = np.asarray(ss.bounds[-1], np.float64)
+    if ss is not None:
+        out[SENSE_AND_SEARCH] = np.asarray(ss.bounds[-1], np.float64)
     oracle_st = np.asarray(suite[ORACLE].stations)
     oracle_st = np.broadcast_to(oracle_st, (n,) + oracle_st.shape[1:]) if shared_map else oracle_st
-    return out, oracle_st, np.asarray(ss.stations)
+    return out, oracle_st, None if ss is None else np.asarray(ss.stations)
 
 
 def _map_for(run_config: TrainConfig, path) -> World:

@@ -36,9 +36,11 @@ def plot_map(ax, world, *, geometries: Optional[Dict[str, np.ndarray]] = None,
     im = ax.imshow(field, origin="lower", extent=[xs[0] * km, xs[-1] * km, ys[0] * km, ys[-1] * km],
                    cmap="Greens", vmin=0, vmax=max(20.0, float(field.max())))
     ax.contour(xs * km, ys * km, field, levels=[3.0], colors="green", linewidths=0.8)
-    em = np.asarray(world.emitter) * km
-    ax.add_patch(Circle(em, world.forbidden_radius * km, color="grey", alpha=0.35, lw=0))
-    ax.plot(*em, marker="*", color="k", ms=14, label="emitter")
+    for h, em in enumerate(np.asarray(world.emitters) * km):  # every emitter and its forbidden disc
+        ax.add_patch(Circle(em, world.forbidden_radius * km, color="grey", alpha=0.35, lw=0))
+        ax.plot(*em, marker="*", color="k", ms=14, label="emitter" if world.n_emitters == 1 else None)
+        if world.n_emitters > 1:
+            ax.annotate(f"emitter {h + 1}", em, xytext=(6, 6), textcoords="offset points", fontsize=8)
     markers = "o^sDvP<>"
     for i, (name, st) in enumerate((trajectories or {}).items()):
         st = np.asarray(st) * km

@@ -153,18 +153,21 @@ def test_no_preset_observes_the_truth(preset):
     env = parts.env
     worlds = sample_env_params(parts, jax.random.PRNGKey(2), 2).world
     world, other = (jax.tree.map(lambda x: x[i], worlds) for i in (0, 1))
-    other = other.replace(emitter=other.emitter + 700.0) if not cfg.random_worlds else other
+    if not cfg.random_worlds:  # move every emitter (several emitters: the others too)
+        extra = None if other.extra_emitters is None else other.extra_emitters + 700.0
+        other = other.replace(emitter=other.emitter + 700.0, extra_emitters=extra)
     stations = env.sample_starts(jax.random.PRNGKey(3), world)
+    H = cfg.env.n_emitters
 
     def view(truth_world, u, nh, estimate):
-        known = known_scenario(truth_world, stations, nh)  # default placeholders: NaN
+        known = env.known(truth_world, stations, nh)  # default placeholders: NaN
         obs = env.observe(u, known, jnp.array(1), estimate, truth_world)
-        return obs.agents, obs.central, env.track(u, known, estimate, truth_world), known.emitter
+        return obs.agents, obs.central, env.track(u, known, estimate, truth_world), known.emitters if H > 1 else known.emitter
 
     @jax.jit  # one program per preset: sense in the true world, then view it from both worlds
     def both(world, other):
-        u, known = env.sense(jax.random.PRNGKey(4), world, world.scenario(stations))
-        est = jnp.array([300.0, -200.0])
+        u, known = env.sense(jax.random.PRNGKey(4), world, env.truth(world, stations))
+        est = jnp.array([300.0, -200.0]) if H == 1 else jnp.array([[300.0, -200.0], [3200.0, 300.0]])
         return view(world, u, known.noise_var, est), view(other, u, known.noise_var, est)
 
     a, b = both(world, other)

@@ -6,7 +6,8 @@ from typing import NamedTuple
 
 import jax
 
-from dpdjax.crlb import error_bound
+import dpdjax.systems as systems
+from dpdjax.crlb import combine_bounds, error_bound, error_bounds_multi
 from dpdjax.physics import World
 
 Array = jax.Array
@@ -26,11 +27,35 @@ class GeometryResult(NamedTuple):
     history: Array
 
 
-def bound_of(world: World, stations: Array) -> Array:
-    """Error bound of a geometry [..., L, 2] on ``world``.  -> [...] m."""
+def geometry_bound(world: World, stations: Array, *, system: str = "dpd", objective: str = "mean") -> Array:
+    """The objective every geometry baseline minimises: the error bound of stations [L, 2] m on
+    ``world``, m.  [].
+
+    One emitter: ``system``'s bound (``dpdjax.crlb.error_bound`` for "dpd"). Several emitters
+    (``world.n_emitters`` > 1, "dpd" only): their bounds combined by ``objective``, "mean"
+    (geometric mean) or "worst" (:func:`dpdjax.crlb.combine_bounds`), as the environment's
+    ``emitter_reward`` does."""
+    if world.n_emitters > 1:
+        if system != "dpd":
+            raise ValueError(f"system: several emitters need 'dpd', got {system!r}")
+        return combine_bounds(error_bounds_multi(world.multi_scenario(stations)), objective)
+    if system == "dpd":
+        return error_bound(world.scenario(stations))
+    return systems.error_bound(world.scenario(stations), system)
+
+
+def bound_of(world: World, stations: Array, objective: str = "mean") -> Array:
+    """Error bound of a geometry [..., L, 2] on ``world`` (:func:`geometry_bound`, "dpd").  -> [...] m."""
     flat = stations.reshape((-1,) + stations.shape[-2:])
-    b = jax.vmap(lambda st: error_bound(world.scenario(st)))(flat)
+    b = jax.vmap(lambda st: geometry_bound(world, st, objective=objective))(flat)
     return b.reshape(stations.shape[:-2])
+
+
+def emitter_bounds_of(world: World, stations: Array) -> Array:
+    """Each emitter's error bound for a geometry [..., L, 2] on ``world``.  -> [..., H] m."""
+    flat = stations.reshape((-1,) + stations.shape[-2:])
+    b = jax.vmap(lambda st: error_bounds_multi(world.multi_scenario(st)))(flat)
+    return b.reshape(stations.shape[:-2] + (world.n_emitters,))
 
 
 def feasible_positions(key: Array, world: World, shape) -> Array:

@@ -21,7 +21,7 @@ Array = jax.Array
 
 
 def _evolve(algo_cls, world: World, key: Array, n_stations: int, population: int, generations: int,
-            algo_kwargs: dict, param_updates: dict) -> GeometryResult:
+            algo_kwargs: dict, param_updates: dict, objective: str = "mean") -> GeometryResult:
     scale = 1000.0  # search in km
     dummy = jnp.zeros((n_stations, 2))
     algo = algo_cls(population_size=population, solution=dummy, **algo_kwargs)
@@ -29,7 +29,7 @@ def _evolve(algo_cls, world: World, key: Array, n_stations: int, population: int
 
     def fitness(pop):
         st = jax.vmap(lambda x: world.project(x * scale))(pop)
-        return jnp.log(bound_of(world, st)), st
+        return jnp.log(bound_of(world, st, objective)), st
 
     k_init, k_pop, k_loop = jax.random.split(key, 3)
     pop0 = feasible_positions(k_pop, world, (population, n_stations)) / scale
@@ -45,22 +45,23 @@ def _evolve(algo_cls, world: World, key: Array, n_stations: int, population: int
 
     state, hist = jax.lax.scan(gen, state, jax.random.split(k_loop, generations))
     best = world.project(state.best_solution.reshape(n_stations, 2) * scale)
-    return GeometryResult(stations=best, bound=bound_of(world, best), history=hist)
+    return GeometryResult(stations=best, bound=bound_of(world, best, objective), history=hist)
 
 
-@functools.partial(jax.jit, static_argnames=("n_stations", "population", "generations"))
+@functools.partial(jax.jit, static_argnames=("n_stations", "population", "generations", "objective"))
 def optimize_ga(world: World, key: Array, *, n_stations: int, population: int = 128,
-                generations: int = 300) -> GeometryResult:
+                generations: int = 300, objective: str = "mean") -> GeometryResult:
     """Genetic algorithm (evosax SimpleGA: truncation selection, Gaussian mutation with a
-    decaying std from 0.5 km, uniform crossover 0.5) minimising log error_bound on ``world``."""
+    decaying std from 0.5 km, uniform crossover 0.5) minimising log error_bound on ``world``
+    (several emitters: the ``objective`` of :func:`dpdjax.baselines.common.geometry_bound`)."""
     sched = optax.exponential_decay(0.5, generations, 0.02)
     return _evolve(SimpleGA, world, key, n_stations, population, generations,
-                   dict(std_schedule=sched), dict(crossover_rate=0.5))
+                   dict(std_schedule=sched), dict(crossover_rate=0.5), objective)
 
 
-@functools.partial(jax.jit, static_argnames=("n_stations", "population", "generations"))
+@functools.partial(jax.jit, static_argnames=("n_stations", "population", "generations", "objective"))
 def optimize_pso(world: World, key: Array, *, n_stations: int, population: int = 128,
-                 generations: int = 300) -> GeometryResult:
+                 generations: int = 300, objective: str = "mean") -> GeometryResult:
     """Particle swarm optimisation (evosax PSO, default inertia 0.75, c1 1.5, c2 2.0)
-    minimising log error_bound on ``world``."""
-    return _evolve(PSO, world, key, n_stations, population, generations, {}, {})
+    minimising log error_bound on ``world`` (several emitters: as :func:`optimize_ga`)."""
+    return _evolve(PSO, world, key, n_stations, population, generations, {}, {}, objective)

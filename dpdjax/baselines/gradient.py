@@ -48,8 +48,8 @@ import jax.numpy as jnp
 import optax
 
 import dpdjax.systems as systems
-from dpdjax.baselines.common import GeometryResult, feasible_positions
-from dpdjax.crlb import error_bound, waveform_constants
+from dpdjax.baselines.common import GeometryResult, feasible_positions, geometry_bound
+from dpdjax.crlb import waveform_constants
 from dpdjax.physics import SPEED_OF_LIGHT, World, element_offsets, wavenumber
 
 Array = jax.Array
@@ -79,9 +79,10 @@ def analytic_optimum_bound(world: World, n_stations: int, system: str = "dpd") -
     return 2.0 / jnp.sqrt(n_stations * eta * (a / R ** 2 + b))
 
 
-@functools.partial(jax.jit, static_argnames=("n_stations", "n_starts", "steps", "system"))
+@functools.partial(jax.jit, static_argnames=("n_stations", "n_starts", "steps", "system", "objective"))
 def optimize_geometry(world: World, key: Array, *, n_stations: int, n_starts: int = 64,
-                      steps: int = 400, learning_rate: float = 0.05, system: str = "dpd") -> GeometryResult:
+                      steps: int = 400, learning_rate: float = 0.05, system: str = "dpd",
+                      objective: str = "mean") -> GeometryResult:
     """Projected Adam on log error_bound from ``n_starts`` random feasible starts (vmapped).
 
     Args:
@@ -96,18 +97,21 @@ def optimize_geometry(world: World, key: Array, *, n_stations: int, n_starts: in
         :data:`dpdjax.systems.SYSTEMS`: "dpd" (default) is :func:`dpdjax.crlb.error_bound`,
         exactly as before the keyword existed; the others are
         ``dpdjax.systems.error_bound(scenario, system)``.
+      objective: with several emitters (``world.n_emitters`` > 1), how their bounds make the
+        objective: "mean" (geometric mean) or "worst" (:func:`dpdjax.baselines.common.geometry_bound`);
+        every forbidden disc is a constraint.
     Returns:
       GeometryResult with the best start's stations [L, 2] m, its bound (of ``system``) on
       ``world`` and the best-so-far bound per step.
     """
     systems.check_system(system)
-    bound_fn = error_bound if system == "dpd" else functools.partial(systems.error_bound, system=system)
+    bound_fn = functools.partial(geometry_bound, world, system=system, objective=objective)
     scale = 1000.0  # optimise in km: unit-scale parameters for Adam
     starts = feasible_positions(key, world, (n_starts, n_stations)) / scale
     opt = optax.adam(optax.cosine_decay_schedule(learning_rate, steps, alpha=1e-3))
 
     def loss(x):
-        return jnp.log(bound_fn(world.scenario(x * scale)))
+        return jnp.log(bound_fn(x * scale))
 
     def project(x):
         return world.project(x * scale) / scale
@@ -115,12 +119,13 @@ def optimize_geometry(world: World, key: Array, *, n_stations: int, n_starts: in
     def active_set(x, g):
         """Drop gradient components that push against an active constraint, so Adam's
         second moments see only the feasible (tangential) directions."""
-        rel = x - world.emitter / scale
-        r = jnp.sqrt(jnp.sum(rel ** 2, -1, keepdims=True))
-        out = rel / jnp.maximum(r, 1e-9)
-        on_disc = r <= world.forbidden_radius / scale * (1 + 1e-4)
-        radial = jnp.sum(g * out, -1, keepdims=True)
-        g = jnp.where(on_disc & (radial > 0), g - radial * out, g)
+        for h in range(world.n_emitters):  # each emitter's forbidden disc
+            rel = x - world.emitters[h] / scale
+            r = jnp.sqrt(jnp.sum(rel ** 2, -1, keepdims=True))
+            out = rel / jnp.maximum(r, 1e-9)
+            on_disc = r <= world.forbidden_radius / scale * (1 + 1e-4)
+            radial = jnp.sum(g * out, -1, keepdims=True)
+            g = jnp.where(on_disc & (radial > 0), g - radial * out, g)
         h = world.half_extent / scale
         on_wall = (jnp.abs(x) >= h * (1 - 1e-6)) & (jnp.sign(x) * -g > 0)
         return jnp.where(on_wall, 0.0, g)
@@ -132,10 +137,10 @@ def optimize_geometry(world: World, key: Array, *, n_stations: int, n_starts: in
         g = jax.vmap(active_set)(x, g)
         upd, state = opt.update(g, state, x)
         x = jax.vmap(project)(optax.apply_updates(x, upd))
-        b = jax.vmap(lambda xi: bound_fn(world.scenario(xi * scale)))(x)
+        b = jax.vmap(lambda xi: bound_fn(xi * scale))(x)
         return (x, state), jnp.min(b)
 
     (x, _), hist = jax.lax.scan(one_step, (starts, opt.init(starts)), None, length=steps)
-    bounds = jax.vmap(lambda xi: bound_fn(world.scenario(xi * scale)))(x)
+    bounds = jax.vmap(lambda xi: bound_fn(xi * scale))(x)
     best = jnp.argmin(bounds)
     return GeometryResult(stations=x[best] * scale, bound=bounds[best], history=hist)

@@ -12,16 +12,24 @@ Array = jax.Array
 
 
 def circle_geometry(world: World, *, n_stations: int, radius: float | None = None,
-                    phase: float = 0.0) -> GeometryResult:
+                    phase: float = 0.0, objective: str = "mean") -> GeometryResult:
     """The rule of thumb: stations evenly spaced on a circle around the emitter.
 
     ``radius`` defaults to just outside the forbidden disc (the free-space optimum radius,
     see :func:`dpdjax.baselines.gradient.analytic_optimum_bound`); ``phase`` rotates the ring, rad.
+    Several emitters: the circle is centred on their centroid and by default passes just
+    outside the farthest forbidden disc (radius = largest centroid-emitter distance +
+    forbidden radius), enclosing them all; the bound is ``objective``'s
+    (:func:`dpdjax.baselines.common.geometry_bound`).
     """
-    r = world.forbidden_radius * 1.001 if radius is None else radius
+    centre, r0 = world.emitter, world.forbidden_radius * 1.001
+    if world.n_emitters > 1:
+        centre = jnp.mean(world.emitters, axis=0)
+        r0 = jnp.max(jnp.linalg.norm(world.emitters - centre, axis=-1)) + r0
+    r = r0 if radius is None else radius
     ang = phase + 2 * jnp.pi * jnp.arange(n_stations) / n_stations
-    st = world.project(world.emitter + r * jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1))
-    b = bound_of(world, st)
+    st = world.project(centre + r * jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1))
+    b = bound_of(world, st, objective)
     return GeometryResult(stations=st, bound=b, history=b[None])
 
 

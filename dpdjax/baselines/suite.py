@@ -58,10 +58,13 @@ class SuiteResult(NamedTuple):
 
 
 def run_suite(worlds: World, n_stations: int, budget: SuiteBudget = SuiteBudget(),
-              methods: Sequence[str] = METHODS, *, fast_compile: bool = False) -> Dict[str, SuiteResult]:
+              methods: Sequence[str] = METHODS, *, fast_compile: bool = False,
+              objective: str = "mean") -> Dict[str, SuiteResult]:
     """Run the baselines on each of B worlds ([B] batched), keys fold_in(SUITE_SEED, b); the
     circle rule's ring phase is 2 pi b / (B L) (its orientation spread over the L-fold
-    symmetric range). Scored on each true world and its empirical model."""
+    symmetric range). Scored on each true world and its empirical model. Worlds with several
+    emitters: every method minimises and is scored by ``objective``
+    (:func:`dpdjax.baselines.common.geometry_bound`)."""
     L, b = n_stations, budget
     unknown = sorted(set(methods) - set(METHODS))
     if unknown:
@@ -71,22 +74,24 @@ def run_suite(worlds: World, n_stations: int, budget: SuiteBudget = SuiteBudget(
     phases = 2 * jnp.pi * jnp.arange(B) / (B * L)
     fns = {
         "gradient (true world, oracle)": lambda w, k, ph: optimize_geometry(
-            w, k, n_stations=L, n_starts=b.n_starts, steps=b.steps).stations,
+            w, k, n_stations=L, n_starts=b.n_starts, steps=b.steps, objective=objective).stations,
         "gradient (empirical)": lambda w, k, ph: optimize_geometry(
-            w.empirical(), k, n_stations=L, n_starts=b.n_starts, steps=b.steps).stations,
+            w.empirical(), k, n_stations=L, n_starts=b.n_starts, steps=b.steps, objective=objective).stations,
         "GA (empirical)": lambda w, k, ph: optimize_ga(
-            w.empirical(), k, n_stations=L, population=b.population, generations=b.generations).stations,
+            w.empirical(), k, n_stations=L, population=b.population, generations=b.generations,
+            objective=objective).stations,
         "PSO (empirical)": lambda w, k, ph: optimize_pso(
-            w.empirical(), k, n_stations=L, population=b.population, generations=b.generations).stations,
-        "circle rule": lambda w, k, ph: circle_geometry(w, n_stations=L, phase=ph).stations,
+            w.empirical(), k, n_stations=L, population=b.population, generations=b.generations,
+            objective=objective).stations,
+        "circle rule": lambda w, k, ph: circle_geometry(w, n_stations=L, phase=ph, objective=objective).stations,
         "random placement": lambda w, k, ph: feasible_positions(k, w, (b.n_random, L)),
     }
     out = {}
     for name in methods:
         def score(w, k, ph, fn=fns[name]):
             st = fn(w, k, ph)
-            return st, bound_of(w, st), bound_of(w.empirical(), st), w.in_low_snr(st)
-        (st, bt, be, low), c_s, r_s = timed(("suite", name, L, b), jax.vmap(score), (worlds, keys, phases),
+            return st, bound_of(w, st, objective), bound_of(w.empirical(), st, objective), w.in_low_snr(st)
+        (st, bt, be, low), c_s, r_s = timed(("suite", name, L, b, objective), jax.vmap(score), (worlds, keys, phases),
                                             fast=fast_compile)
         out[name] = SuiteResult(*map(np.asarray, (st, bt, be, low)), compile_s=c_s, run_s=r_s)
     return out
