@@ -172,7 +172,11 @@ def _map_for(run_config: TrainConfig, path) -> World:
     if declared is not None and declared != run_config.env.n_stations:
         raise UsageError(f"n_stations: the map {path} is for {declared} stations, the run has "
                          f"{run_config.env.n_stations}")
-    return World.from_file(path)
+    world = World.from_file(path)
+    if world.n_emitters != run_config.env.n_emitters:
+        raise UsageError(f"n_emitters: the map {path} has {world.n_emitters} emitter(s), the run was trained "
+                         f"for {run_config.env.n_emitters}")
+    return world
 
 
 def evaluate_run_dir(run_dir: str, out: str, *, step: Optional[int] = None, episodes: Optional[int] = None,

@@ -12,12 +12,16 @@ standard deviations along the principal axes, the first axis's angle from +x, pe
 optional too are ``World.create``'s other arguments under their own names, with the unit as
 a suffix: ``n_bins``, ``bin_spacing_hz``, ``n_snapshots``, ``snr_db``, ``carrier_hz``,
 ``n_elements``, ``ref_distance_m``, ``waveform_seed``. ``n_stations`` (optional) says which
-station count the map is meant for: a run of another count refuses it.
+station count the map is meant for: a run of another count refuses it. Several emitters:
+``extra_emitters_m`` [[x, y], ...] lists the emitters beside ``emitter_m`` and
+``emitter_correlation`` (default 0.5) their waveforms' correlation (``World.with_emitters``); a
+run trained for another number of emitters refuses the map.
 
 NPZ: arrays ``noise_db`` [ny, nx] (the noise rise in dB on a regular grid of nodes covering
 the map: row j at y = -h + 2h j / (ny - 1), column i at x = -h + 2h i / (nx - 1), h = extent/2;
 ny, nx >= 2; interpolated bilinearly, :func:`dpdjax.physics.bilinear`), ``extent_m``,
-``emitter_m`` [2], ``forbidden_radius_m``, and optionally ``n_stations`` and the scalars above.
+``emitter_m`` [2], ``forbidden_radius_m``, and optionally ``n_stations``, ``extra_emitters_m``
+[H-1, 2] and the scalars above.
 
 Every problem is a :class:`~dpdjax.errors.UsageError` naming the file and the field.
 """
@@ -40,6 +44,8 @@ OPTIONAL = {"n_bins": "n_bins", "bin_spacing_hz": "bin_spacing_hz", "n_snapshots
             "ref_distance_m": "ref_distance", "waveform_seed": "waveform_seed"}
 INTEGER_FIELDS = ("n_bins", "n_snapshots", "n_elements", "waveform_seed", "n_stations")
 REGION_FIELDS = ("centre_m", "std_m", "angle_deg", "peak_db")
+EMITTER_FIELDS = ("extra_emitters_m", "emitter_correlation")
+DEFAULT_CORRELATION = 0.5  # physics.DEFAULT_EMITTER_CORRELATION (physics imports this module)
 
 
 def _number(where: str, value: Any, *, integer: bool = False) -> float:
@@ -84,17 +90,22 @@ def _regions(prefix: str, rows: Any) -> list:
 
 class MapSpec(NamedTuple):
     """A parsed map file: ``World.create``'s keyword arguments, the noise grid (``.npz``) or None,
-    the declared station count or None, and the prefix that names the file in errors."""
+    the declared station count or None, the prefix that names the file in errors, and the
+    further emitters [(x, y), ...] (empty for one) with their waveforms' correlation."""
 
     kwargs: Dict[str, Any]
     noise_db: Optional[np.ndarray]
     n_stations: Optional[int]
     prefix: str
+    extra_emitters: tuple = ()
+    correlation: float = DEFAULT_CORRELATION
 
 
 # World.create argument -> the file's field, for its errors
 _FILE_FIELDS = {v: k for k, v in OPTIONAL.items()} | {"extent": "extent_m", "emitter": "emitter_m",
-                                                       "forbidden_radius": "forbidden_radius_m"}
+                                                       "forbidden_radius": "forbidden_radius_m",
+                                                       "extra_emitters": "extra_emitters_m",
+                                                       "correlation": "emitter_correlation"}
 
 
 def file_error(spec: MapSpec, error: ValueError) -> UsageError:
@@ -116,7 +127,12 @@ def _spec(prefix: str, fields: Dict[str, Any], regions: list, grid: Optional[np.
         n = _number(prefix + "n_stations", fields["n_stations"], integer=True)
         if n < 2:
             raise UsageError(f"{prefix}n_stations: must be >= 2, got {n}")
-    return MapSpec(kwargs=kwargs, noise_db=grid, n_stations=n, prefix=prefix)
+    extra = fields.get("extra_emitters_m", [])
+    if not isinstance(extra, (list, tuple)):
+        raise UsageError(f"{prefix}extra_emitters_m: must be a list of pairs [x, y], got {extra!r}")
+    extra = tuple(_pair(f"{prefix}extra_emitters_m[{i}]", e) for i, e in enumerate(extra))
+    rho = _number(prefix + "emitter_correlation", fields.get("emitter_correlation", DEFAULT_CORRELATION))
+    return MapSpec(kwargs=kwargs, noise_db=grid, n_stations=n, prefix=prefix, extra_emitters=extra, correlation=rho)
 
 
 def _check_fields(prefix: str, fields: Dict[str, Any], allowed) -> None:
@@ -142,7 +158,7 @@ def read_map(path) -> MapSpec:
         raise UsageError(f"{prefix}not valid JSON ({e})") from None
     if not isinstance(fields, dict):
         raise UsageError(f"{prefix}must hold a JSON object, got {type(fields).__name__}")
-    _check_fields(prefix, fields, set(REQUIRED) | set(OPTIONAL) | {"regions", "n_stations"})
+    _check_fields(prefix, fields, set(REQUIRED) | set(OPTIONAL) | set(EMITTER_FIELDS) | {"regions", "n_stations"})
     return _spec(prefix, fields, _regions(prefix, fields.get("regions", [])), None)
 
 
@@ -152,7 +168,7 @@ def _read_npz(path: Path, prefix: str) -> MapSpec:
             fields = {k: z[k] for k in z.files}
     except (ValueError, OSError) as e:
         raise UsageError(f"{prefix}not a readable .npz ({e})") from None
-    _check_fields(prefix, fields, set(REQUIRED) | set(OPTIONAL) | {"noise_db", "n_stations"})
+    _check_fields(prefix, fields, set(REQUIRED) | set(OPTIONAL) | set(EMITTER_FIELDS) | {"noise_db", "n_stations"})
     if "noise_db" not in fields:
         raise UsageError(f"{prefix}noise_db: missing (an [ny, nx] grid of the noise rise in dB)")
     grid = np.asarray(fields.pop("noise_db"))
@@ -160,7 +176,8 @@ def _read_npz(path: Path, prefix: str) -> MapSpec:
         raise UsageError(f"{prefix}noise_db: must be a numeric [ny, nx] grid with ny, nx >= 2, got shape {grid.shape}")
     if not np.all(np.isfinite(grid)) or np.any(grid < 0):
         raise UsageError(f"{prefix}noise_db: must be finite and >= 0 dB")
-    scalars = {k: (v.tolist() if k == "emitter_m" or v.size != 1 else v.item()) for k, v in fields.items()}
+    scalars = {k: (v.tolist() if k in ("emitter_m", "extra_emitters_m") or v.size != 1 else v.item())
+               for k, v in fields.items()}
     return _spec(prefix, scalars, [], grid.astype(np.float32))
 
 
@@ -175,6 +192,8 @@ def save_world_json(path, world, *, n_stations: Optional[int] = None) -> None:
                                   np.asarray(world.region_angles), np.asarray(world.region_db))]
     d = dict(extent_m=world.extent, emitter_m=[float(x) for x in np.asarray(world.emitter)],
              forbidden_radius_m=world.forbidden_radius, regions=rows)
+    if world.extra_emitters is not None:
+        d["extra_emitters_m"] = np.asarray(world.extra_emitters, float).tolist()
     if n_stations is not None:
         d["n_stations"] = int(n_stations)
     Path(path).write_text(json.dumps(d, indent=1) + "\n")

@@ -352,7 +352,7 @@ _DEFAULT_REGIONS = _polar_regions(_DEFAULT_REGIONS_POLAR)
 # geometry for one emitter is poor for another. Their known waveforms correlate at 0.5 in every
 # bin (eq. 12's Z_vv(j)^-1 then matters), the first keeping the single-emitter waveform.
 DEFAULT_EXTRA_EMITTERS = ((3500.0, 0.0), (-1500.0, -3500.0))
-DEFAULT_EMITTER_CORRELATION = 0.5
+DEFAULT_EMITTER_CORRELATION = maps.DEFAULT_CORRELATION  # 0.5 (a map file's default too)
 MAX_DEFAULT_EMITTERS = 1 + len(DEFAULT_EXTRA_EMITTERS)
 
 
@@ -541,7 +541,7 @@ class World:
         documents both formats). A malformed file is a UsageError naming the file's field."""
         spec = maps.read_map(path)
         try:
-            world = cls.create(**spec.kwargs)
+            world = cls.create(**spec.kwargs).with_emitters(spec.extra_emitters, correlation=spec.correlation)
         except ValueError as e:
             raise maps.file_error(spec, e) from None
         return world if spec.noise_db is None else world.replace(noise_grid=jnp.asarray(spec.noise_db))

@@ -177,3 +177,26 @@ def test_multi_emitter_experiment_quick(tmp_path):
     assert t["for emitter 1 alone"]["emitters_m"][0] < t["for emitter 2 alone"]["emitters_m"][0]
     assert t["for emitter 2 alone"]["emitters_m"][1] < t["for emitter 1 alone"]["emitters_m"][1]
     assert res["n_emitters"] == 2
+
+
+def test_map_files_carry_several_emitters(tmp_path):
+    from dpdjax.errors import UsageError
+    from dpdjax.evaluation import _map_for
+    from dpdjax.maps import save_world_json
+    path = tmp_path / "h2.json"
+    save_world_json(path, World.default(2), n_stations=4)
+    back = World.from_file(path)
+    np.testing.assert_allclose(back.emitters, World.default(2).emitters)
+    np.testing.assert_allclose(back.waveforms, World.default(2).waveforms, atol=1e-6)
+    assert _map_for(PRESETS["paper_h2"].config, path).n_emitters == 2
+    with pytest.raises(UsageError, match="^n_emitters"):  # a run for one emitter refuses it
+        _map_for(dataclasses.replace(PRESETS["paper"].config, env=dataclasses.replace(
+            PRESETS["paper"].config.env, n_stations=4)), path)
+    d = json.loads(path.read_text())
+    for field, value, pattern in [("extra_emitters_m", [[1500.0, 0.0]], "extra_emitters_m: .*apart"),
+                                  ("extra_emitters_m", [[1.0]], r"extra_emitters_m\[0\]"),
+                                  ("emitter_correlation", 1.5, "emitter_correlation")]:
+        bad = tmp_path / "bad.json"
+        bad.write_text(json.dumps(dict(d, **{field: value})))
+        with pytest.raises(UsageError, match=f"^{bad}: {pattern}"):
+            World.from_file(bad)
