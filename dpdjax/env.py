@@ -406,7 +406,8 @@ class LocationEnv:
         "dpd_unknown_t0", the same with a transmit time drawn uniformly over the delay period
         1/df at every call (:func:`dpdjax.systems.apply_transmit_time`); "aoa", the sample
         covariances [L, M, M] (:func:`dpdjax.systems.sample_covariance_aoa`), the noise from
-        their smallest eigenvalues."""
+        their smallest eigenvalues. With H emitters: eq. 12's columns U [H, L, J, M]
+        (:func:`dpdjax.physics.sample_statistic_multi`)."""
         system, trig = self.config.system, self.config.trig
         if self._multi:
             draw = lambda: sample_statistic_multi(key, truth)

@@ -14,8 +14,9 @@ Methods, all scored by the final geometry's bounds on the true map:
 
 * agents with messages and naive agents (paper: ``RUNS/paper_h2_{comm,naive}_s{seed}``, what
   ``python -m dpdjax.train --preset paper_h2 [--no-comm]`` writes; a missing one is trained;
-  quick: vmapped over seeds and cached), greedy, over the ``eval_episodes`` fixed evaluation
-  starts; the uniform random policy on the same starts and noise;
+  quick: vmapped over seeds and cached), greedy (argmax actions, the message's mean) and
+  stochastic (sampled actions and messages, as in training), over the ``eval_episodes`` fixed
+  evaluation starts; the uniform random policy on the same starts and noise;
 * placements with a model of the map and both emitters: the oracle (projected gradient on the
   true map, multi-start), gradient / GA / PSO on the empirical model (no low-SNR regions), the
   circle rule (a circle around the emitters' centroid enclosing both forbidden discs), random
@@ -24,7 +25,8 @@ Methods, all scored by the final geometry's bounds on the true map:
 Per method: the combined bound, each emitter's bound and the worse of the two (mean and
 standard error: over seeds for the agents, each seed's mean over the episodes; over optimiser
 keys for the placements), the ratio to the oracle (the best oracle run), and the fraction of
-final stations in low-SNR regions. Messages vs naive: Welch's test with seeds as the unit.
+final stations in low-SNR regions. Messages vs naive: Welch's test with seeds as the unit
+(greedy and stochastic policies apart).
 
 The trade-off: the oracle geometry for each emitter alone (only that emitter transmitting, the
 same map) against the one for both, each scored for both emitters; the figure
@@ -54,11 +56,12 @@ from dpdjax.timing import timed
 from dpdjax.train import broadcast_world
 from experiments import cli, stats
 from experiments.presets import ExperimentPreset
-from experiments.rollouts import evaluate_run
+from experiments.rollouts import evaluate_run, sample_run
 from experiments.runs import VARIANT_LABELS
 
 NAME = "multi_emitter"
 AGENTS, NAIVE = VARIANT_LABELS["comm"], VARIANT_LABELS["naive"]
+SAMPLED = " (stochastic policy)"  # the agents' sampled actions and messages, as in training
 RANDOM_POLICY = "random policy"
 TRADEOFF_SEED = 5  # optimiser key of the trade-off geometries
 
@@ -128,18 +131,22 @@ def table(result: dict) -> str:
         per = " | ".join(fmt(e) for e in r["emitters_m"])
         lines.append(f"| {name} | {fmt(r['combined_m'])} | {per} | {fmt(r['worst_m'])} | "
                      f"{r['ratio_to_oracle']:.3f} | {r['in_low_snr']:.3f} | {r['n']} {r['unit']} |")
-    w = result["messages_vs_naive"]
-    p = "n/a" if w["p"] is None else f"{w['p']:.3g}"
+    def welch_line(what, w):
+        p = "n/a" if w["p"] is None else f"{w['p']:.3g}"
+        return (f"- messages vs naive, {what}, combined bound, seeds as the unit: {w['difference']:+.3f} ± "
+                f"{w['standard_error']:.3f} m, Welch p = {p} "
+                f"({'significant' if w['significant'] else 'not significant'}, {w['n_a']} + {w['n_b']} seeds)")
     lines += ["", f"Map: the default map with {H} emitters at {result['emitters_m']} m "
               f"({result['n_stations']} stations, {result['t_max']} steps, objective "
-              f"'{result['objective']}'). Agents: greedy, {result['episodes']} evaluation episodes per seed, "
-              f"seeds {result['seeds']}; mean ± s.e. over seeds (each seed's mean over episodes). "
+              f"'{result['objective']}'). Agents: {result['episodes']} evaluation episodes per seed, "
+              f"seeds {result['seeds']}; mean ± s.e. over seeds (each seed's mean over episodes); "
+              "greedy: argmax actions and the message's mean; stochastic: sampled actions and "
+              "messages (as in training), the same starts and noise. "
               "Placements: mean ± s.e. over optimiser keys; the ratio is to the best oracle run "
               f"({result['oracle_best_m']:.3f} m).",
               "",
-              f"- messages vs naive, combined bound, seeds as the unit: {w['difference']:+.3f} ± "
-              f"{w['standard_error']:.3f} m, Welch p = {p} "
-              f"({'significant' if w['significant'] else 'not significant'}, {w['n_a']} + {w['n_b']} seeds)",
+              welch_line("greedy", result["messages_vs_naive"]),
+              welch_line("stochastic policies", result["messages_vs_naive_stochastic"]),
               "", "Trade-off (oracle geometries, each scored for every emitter):", "",
               "| geometry | combined (m) | " + head + " |", "| --- | --- | " + "--- | " * H]
     for name, r in result["tradeoff"].items():
@@ -185,17 +192,21 @@ def main(argv=None) -> dict:
     bounds, low = {}, {}  # method -> per-emitter bounds [units, geometries, H]; low-SNR fraction [units]
     agents_final = None
     for variant, label in (("comm", AGENTS), ("naive", NAIVE)):
-        per_seed, lows = [], []
+        per_seed, lows, sampled, sampled_low = [], [], [], []
         for i, r in enumerate(setup.trained(variant)):
             greedy, rand, _, _ = evaluate_run(preset, r, worlds, key)
             final = np.asarray(greedy.stations[-1])
             per_seed.append(episode_bounds(world, final, preset.fast_compile))
             lows.append(np.asarray(greedy.in_low_snr[-1], np.float64).mean())
+            stoch = sample_run(preset, r, worlds, key)
+            sampled.append(episode_bounds(world, np.asarray(stoch.stations[-1]), preset.fast_compile))
+            sampled_low.append(np.asarray(stoch.in_low_snr[-1], np.float64).mean())
             if i == 0 and variant == "comm":
                 agents_final = final
                 bounds[RANDOM_POLICY] = episode_bounds(world, np.asarray(rand.stations[-1]), preset.fast_compile)[None]
                 low[RANDOM_POLICY] = np.asarray(rand.in_low_snr[-1], np.float64).mean()[None]
         bounds[label], low[label] = np.stack(per_seed), np.asarray(lows)
+        bounds[label + SAMPLED], low[label + SAMPLED] = np.stack(sampled), np.asarray(sampled_low)
     suite = run_suite(jax.tree.map(lambda x: x[:preset.n_static], worlds), train.env.n_stations, preset.static,
                       fast_compile=preset.fast_compile, objective=objective)
     for m in METHODS:
@@ -204,16 +215,18 @@ def main(argv=None) -> dict:
         bounds[m] = b.reshape(st.shape[0], -1, b.shape[-1])
         low[m] = suite[m].in_low_snr.reshape(st.shape[0], -1).astype(np.float64).mean(-1)
     oracle_best = float(np.min(suite[ORACLE].bound_true))
-    order = [AGENTS, NAIVE, *[m for m in METHODS if m != ORACLE], RANDOM_POLICY, ORACLE]
-    units = {AGENTS: "seeds", NAIVE: "seeds", RANDOM_POLICY: "seed (the first's starts)"}
+    order = [AGENTS, NAIVE, AGENTS + SAMPLED, NAIVE + SAMPLED, *[m for m in METHODS if m != ORACLE],
+             RANDOM_POLICY, ORACLE]
+    units = {RANDOM_POLICY: "seed (the first's starts)"} | {k: "seeds" for k in order[:4]}
     methods = {m: bounds_row(bounds[m], objective, oracle_best, low[m], units.get(m, "optimiser keys"))
                for m in order}
-    per_seed = {k: methods[k]["per_unit_combined_m"] for k in (AGENTS, NAIVE)}
+    per_seed = {k: methods[k]["per_unit_combined_m"] for k in order[:4]}
     result = dict(cli.meta(preset, experiment=NAME, seeds_used=list(setup.seeds)), n_emitters=world.n_emitters,
                   emitters_m=np.asarray(world.emitters).tolist(), n_stations=train.env.n_stations,
                   t_max=train.env.t_max, objective=objective, episodes=n, seeds=list(setup.seeds),
                   methods=methods, oracle_best_m=oracle_best,
                   messages_vs_naive=stats.welch(per_seed[AGENTS], per_seed[NAIVE]),
+                  messages_vs_naive_stochastic=stats.welch(per_seed[AGENTS + SAMPLED], per_seed[NAIVE + SAMPLED]),
                   tradeoff=tradeoff(preset, world),
                   suite_wall_s={m: dict(compile=suite[m].compile_s, run=suite[m].run_s) for m in METHODS})
     plot(out / f"{NAME}.png", world, result, agents_final)

@@ -1,5 +1,6 @@
-"""A trained run's episodes on given worlds (:func:`dpdjax.evaluation.evaluate`), compiled once
-per shape and timed (:func:`dpdjax.timing.timed`), and the agents' values along them."""
+"""A trained run's episodes on given worlds (:func:`dpdjax.evaluation.evaluate`; the stochastic
+policy, :func:`sample_run`), compiled once per shape and timed (:func:`dpdjax.timing.timed`), and
+the agents' values along them."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from dpdjax.env import EnvParams
 from dpdjax.evaluation import evaluate
 from dpdjax.physics import World
 from dpdjax.timing import timed
-from dpdjax.train import Trajectory, broadcast_world, forward_sequence, make_components
+from dpdjax.train import SAMPLE, Trajectory, broadcast_world, forward_sequence, make_components, rollout
 from experiments.presets import ExperimentPreset
 from experiments.runs import TrainedRun
 
@@ -36,6 +37,19 @@ def evaluate_run(preset: ExperimentPreset, run: TrainedRun, worlds: World, key=N
     (greedy, rand), c_s, r_s = timed(("evaluate", config), fn, (run.params, EnvParams(world=worlds), key),
                                      fast=preset.fast_compile)
     return greedy, rand, c_s, r_s
+
+
+def sample_run(preset: ExperimentPreset, run: TrainedRun, worlds: World, key=None) -> Trajectory:
+    """Episodes of ``run``'s stochastic policy (sampled actions and messages, as in training) on
+    per-episode ``worlds`` ([N] batched), from the same starts and noise as :func:`evaluate_run`
+    for the same ``key`` (default ``PRNGKey(eval_seed)``). One compiled program per config."""
+    n = jax.tree.leaves(worlds)[0].shape[0]
+    config = dataclasses.replace(run.config, eval_episodes=n)
+    key = jax.random.PRNGKey(config.eval_seed) if key is None else key
+    parts = make_components(config)
+    fn = lambda params, env_params, k: rollout(parts, params, k, n_envs=n, mode=SAMPLE, env_params=env_params)
+    traj, _, _ = timed(("sample", config), fn, (run.params, EnvParams(world=worlds), key), fast=preset.fast_compile)
+    return traj
 
 
 def agent_values(preset: ExperimentPreset, run: TrainedRun, traj: Trajectory) -> np.ndarray:

@@ -53,7 +53,7 @@ def random_scene(key, *, L=None, M=None, J=None, K=None, span=4000.0, freq_offse
 # would leave the other workers idle at the end.
 LONGEST_FIRST = ("test_train.py", "test_reliability.py", "test_experiments.py", "test_multi_emitter.py",
                  "test_env.py", "test_fast_kernels.py", "test_notebooks.py", "test_system_training.py",
-                 "test_generalist.py", "test_generalization.py",
+                 "test_generalist.py", "test_generalization.py", "test_several_emitters.py",
                  "test_env_systems.py", "test_systems.py", "test_integrations.py", "test_sharding.py",
                  "test_benchmarks.py", "test_dpd_vs_two_step.py", "test_properties.py", "test_estimator.py",
                  "test_baselines.py", "test_crlb.py")

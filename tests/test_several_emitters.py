@@ -168,7 +168,8 @@ def test_multi_emitter_experiment_quick(tmp_path):
     saved = json.loads((tmp_path / "out" / "multi_emitter.json").read_text())
     assert (tmp_path / "out" / "multi_emitter.png").exists() and (tmp_path / "out" / "multi_emitter.md").exists()
     m = saved["methods"]
-    for name in (multi_emitter.AGENTS, multi_emitter.NAIVE, "gradient (true world, oracle)", "GA (empirical)",
+    for name in (multi_emitter.AGENTS, multi_emitter.NAIVE, multi_emitter.AGENTS + multi_emitter.SAMPLED,
+                 multi_emitter.NAIVE + multi_emitter.SAMPLED, "gradient (true world, oracle)", "GA (empirical)",
                  "PSO (empirical)", "circle rule", multi_emitter.RANDOM_POLICY):
         assert len(m[name]["emitters_m"]) == 2 and np.isfinite(m[name]["combined_m"]["mean"])
     assert m[multi_emitter.AGENTS]["n"] == 2 and saved["messages_vs_naive"]["n_a"] == 2
