@@ -239,6 +239,10 @@ _H2_ENV = dict(n_stations=4, n_emitters=2)
 PRESETS["paper_h2"] = Preset(
     "paper_h2", dataclasses.replace(_paper_config(), env=dataclasses.replace(_paper_config().env, **_H2_ENV)),
     _PAPER_HPARAMS, description="two emitters and four stations on the paper's map")
+PRESETS["paper_h2_worst"] = Preset(
+    "paper_h2_worst", dataclasses.replace(PRESETS["paper_h2"].config, env=dataclasses.replace(
+        PRESETS["paper_h2"].config.env, emitter_reward="worst")),
+    _PAPER_HPARAMS, description="paper_h2 with the worst emitter's bound as the reward (-max_h log10 B_h)")
 PRESETS["h2_quick"] = Preset(
     "h2_quick", dataclasses.replace(PRESETS["quick"].config, env=dataclasses.replace(PRESETS["quick"].config.env,
                                                                                       **_H2_ENV)),
