@@ -37,8 +37,6 @@ the oracle's geometry). The baselines' results are cached in CACHE (keyed by map
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import time
 from pathlib import Path
 from typing import Dict
@@ -46,17 +44,17 @@ from typing import Dict
 import jax
 import numpy as np
 
-from dpdjax.baselines.suite import SuiteBudget, SuiteResult, run_suite
+from dpdjax.baselines.suite import SuiteBudget, SuiteResult
 from dpdjax.cliutil import run_command
 from dpdjax.config import config_to_dict
 from dpdjax.errors import UsageError
 from dpdjax.evaluation import ORACLE, heldout_worlds, run_sense_and_search
 from dpdjax.plotting import new_figure, plot_map
-from dpdjax.runio import jsonable
 from experiments import cli, stats
 from experiments.presets import ExperimentPreset
 from experiments.rollouts import evaluate_run
 from experiments.runs import VARIANT_LABELS, load_trained
+from experiments.suite_cache import suite_cached as cached_suite
 
 NAME = "generalization"
 AGENTS, NAIVE = VARIANT_LABELS["comm"], VARIANT_LABELS["naive"]
@@ -79,21 +77,8 @@ def suite_cached(preset: ExperimentPreset, maps, cache: Path) -> Dict[str, Suite
     train = preset.train
     key = dict(maps=train.map_kwargs, n=preset.n_static, L=train.env.n_stations, budget=dataclasses.asdict(preset.static),
                methods=MODEL_METHODS, fast=preset.fast_compile)
-    digest = hashlib.sha256(json.dumps(jsonable(key), sort_keys=True).encode()).hexdigest()[:12]
-    path = Path(cache) / f"suite-{digest}.npz"
-    if path.exists():
-        with np.load(path) as z:
-            walls = json.loads(str(z["walls"]))
-            return {m: SuiteResult(*(z[f"{i}/{f}"] for f in ("stations", "bound_true", "bound_empirical", "in_low_snr")),
-                                   compile_s=walls[m][0], run_s=walls[m][1]) for i, m in enumerate(MODEL_METHODS)}
-    res = run_suite(maps, train.env.n_stations, preset.static, MODEL_METHODS, fast_compile=preset.fast_compile)
-    arrays = {f"{i}/{f}": getattr(res[m], f) for i, m in enumerate(MODEL_METHODS)
-              for f in ("stations", "bound_true", "bound_empirical", "in_low_snr")}
-    walls = {m: (res[m].compile_s, res[m].run_s) for m in MODEL_METHODS}
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, walls=json.dumps(walls), **arrays)
-    tmp.replace(path)
-    return res
+    return cached_suite(cache, key, maps, train.env.n_stations, preset.static, MODEL_METHODS,
+                        fast_compile=preset.fast_compile)
 
 
 def method_row(bounds: np.ndarray, oracle: np.ndarray, low: np.ndarray, reference=None) -> dict:

@@ -1,7 +1,7 @@
 """Several emitters: trained agents, the oracle and the baselines placing stations for two emitters at once.
 
     python -m experiments.multi_emitter --preset {quick,paper} --out DIR [--runs RUNS] [--cache CACHE]
-        [--seeds 0 1 2]
+        [--seeds 0 1 2] [--compare RUN_DIR ...]
 
 The map: the default map with its second emitter (``World.default(2)``: the paper's emitter at
 the centre and one 3.5 km east; waveforms correlated at 0.5), four stations (paper preset
@@ -26,7 +26,10 @@ Per method: the combined bound, each emitter's bound and the worse of the two (m
 standard error: over seeds for the agents, each seed's mean over the episodes; over optimiser
 keys for the placements), the ratio to the oracle (the best oracle run), and the fraction of
 final stations in low-SNR regions. Messages vs naive: Welch's test with seeds as the unit
-(greedy and stochastic policies apart).
+(greedy and stochastic policies apart). ``--compare`` scores other trained run directories with
+the same stations and emitters (e.g. ``--preset paper_h2_worst``, trained on the worst
+emitter's bound) on the same starts, greedy and stochastic, one row each; every row is scored
+by the same objective and the worse emitter's bound. The baselines are cached in CACHE.
 
 The trade-off: the oracle geometry for each emitter alone (only that emitter transmitting, the
 same map) against the one for both, each scored for both emitters; the figure
@@ -36,6 +39,7 @@ and each geometry's per-emitter bounds. Writes DIR/multi_emitter.{json,md,png}.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 from typing import Dict
@@ -46,9 +50,11 @@ import numpy as np
 
 from dpdjax.baselines.common import emitter_bounds_of
 from dpdjax.baselines.gradient import optimize_geometry
-from dpdjax.baselines.suite import METHODS, SuiteBudget, run_suite
+from dpdjax.baselines.suite import METHODS, SuiteBudget
 from dpdjax.cliutil import run_command
+from dpdjax.config import config_to_dict
 from dpdjax.crlb import combine_bounds
+from dpdjax.errors import UsageError
 from dpdjax.evaluation import ORACLE
 from dpdjax.physics import World
 from dpdjax.plotting import new_figure, plot_map
@@ -57,7 +63,8 @@ from dpdjax.train import broadcast_world
 from experiments import cli, stats
 from experiments.presets import ExperimentPreset
 from experiments.rollouts import evaluate_run, sample_run
-from experiments.runs import VARIANT_LABELS
+from experiments.runs import VARIANT_LABELS, load_trained
+from experiments.suite_cache import suite_cached
 
 NAME = "multi_emitter"
 AGENTS, NAIVE = VARIANT_LABELS["comm"], VARIANT_LABELS["naive"]
@@ -154,33 +161,48 @@ def table(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot(path: Path, world: World, result: dict, agents_final: np.ndarray) -> None:
+def plot(path: Path, world: World, result: dict, finals: Dict[str, np.ndarray]) -> None:
+    """The map with the trade-off's oracle geometries and ``finals`` (label -> the final stations
+    [N, L, 2] of one run's greedy episodes), and each geometry's per-emitter bounds."""
     fig = new_figure(figsize=(14, 6))
     ax_map, ax_bar = fig.subplots(1, 2, gridspec_kw=dict(width_ratios=[1.2, 1]))
     geoms = {name: np.asarray(r["stations_m"]) for name, r in result["tradeoff"].items()}
     plot_map(ax_map, world, geometries=geoms, title="oracle geometries and the agents' final stations")
-    st = agents_final.reshape(-1, 2) * 1e-3
-    ax_map.plot(st[:, 0], st[:, 1], ".", color="k", ms=2, alpha=0.25, label="agents (final, all episodes)")
+    for (label, final), color in zip(finals.items(), ("k", "C4")):
+        st = final.reshape(-1, 2) * 1e-3
+        ax_map.plot(st[:, 0], st[:, 1], ".", color=color, ms=3, alpha=0.2, label=f"{label} (final, every episode)")
     ax_map.legend(loc="upper right", fontsize=7)
     H = result["n_emitters"]
-    names = list(result["tradeoff"]) + [AGENTS]
+    names = list(result["tradeoff"]) + [AGENTS, NAIVE]
     width = 0.8 / H
     for h in range(H):
-        vals = [result["tradeoff"][n]["emitters_m"][h] for n in names[:-1]] + \
-               [result["methods"][AGENTS]["emitters_m"][h]["mean"]]
+        vals = [result["tradeoff"][n]["emitters_m"][h] for n in names[:-2]] + \
+               [result["methods"][n]["emitters_m"][h]["mean"] for n in names[-2:]]
         ax_bar.bar(np.arange(len(names)) + (h - (H - 1) / 2) * width, vals, width, label=f"emitter {h + 1}")
     ax_bar.set_xticks(np.arange(len(names)), names, rotation=15, fontsize=8)
     ax_bar.set_ylabel("error bound (m)")
     ax_bar.set_yscale("log")
-    ax_bar.set_title("each geometry's bound for each emitter")
+    ax_bar.set_title("each geometry's bound for each emitter (agents: mean over seeds)")
     ax_bar.legend(fontsize=8)
     ax_bar.grid(True, axis="y", which="both", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
 
+def scored_episodes(preset: ExperimentPreset, run, world: World, worlds, key):
+    """Per-emitter final bounds [N, H] and low-SNR fractions of ``run``'s greedy and stochastic
+    episodes, and its greedy and random-policy trajectories."""
+    greedy, rand, _, _ = evaluate_run(preset, run, worlds, key)
+    stoch = sample_run(preset, run, worlds, key)
+    score = lambda traj: (episode_bounds(world, np.asarray(traj.stations[-1]), preset.fast_compile),
+                          np.asarray(traj.in_low_snr[-1], np.float64).mean())
+    return score(greedy), score(stoch), greedy, rand
+
+
 def main(argv=None) -> dict:
-    setup = cli.parse(__doc__.split("\n\n")[0], argv, seeds=True, presets=MULTI_EMITTER_PRESETS)
+    setup = cli.parse(__doc__.split("\n\n")[0], argv, seeds=True, presets=MULTI_EMITTER_PRESETS,
+                      extra=lambda p: p.add_argument("--compare", nargs="+", default=[], metavar="RUN_DIR",
+                                                     help="other run directories to score on the same starts"))
     preset, out = setup.preset, setup.out
     t0 = time.perf_counter()
     train = preset.train
@@ -190,34 +212,47 @@ def main(argv=None) -> dict:
     worlds = broadcast_world(world, n).world
     key = jax.random.PRNGKey(train.eval_seed)
     bounds, low = {}, {}  # method -> per-emitter bounds [units, geometries, H]; low-SNR fraction [units]
-    agents_final = None
+    finals = {}  # the first seed's greedy final stations of each variant, for the figure
     for variant, label in (("comm", AGENTS), ("naive", NAIVE)):
-        per_seed, lows, sampled, sampled_low = [], [], [], []
+        scored = []
         for i, r in enumerate(setup.trained(variant)):
-            greedy, rand, _, _ = evaluate_run(preset, r, worlds, key)
-            final = np.asarray(greedy.stations[-1])
-            per_seed.append(episode_bounds(world, final, preset.fast_compile))
-            lows.append(np.asarray(greedy.in_low_snr[-1], np.float64).mean())
-            stoch = sample_run(preset, r, worlds, key)
-            sampled.append(episode_bounds(world, np.asarray(stoch.stations[-1]), preset.fast_compile))
-            sampled_low.append(np.asarray(stoch.in_low_snr[-1], np.float64).mean())
+            g, st, greedy, rand = scored_episodes(preset, r, world, worlds, key)
+            scored.append((g, st))
+            if i == 0:
+                finals[f"{label}, seed {r.seed}"] = np.asarray(greedy.stations[-1])
             if i == 0 and variant == "comm":
-                agents_final = final
                 bounds[RANDOM_POLICY] = episode_bounds(world, np.asarray(rand.stations[-1]), preset.fast_compile)[None]
                 low[RANDOM_POLICY] = np.asarray(rand.in_low_snr[-1], np.float64).mean()[None]
-        bounds[label], low[label] = np.stack(per_seed), np.asarray(lows)
-        bounds[label + SAMPLED], low[label + SAMPLED] = np.stack(sampled), np.asarray(sampled_low)
-    suite = run_suite(jax.tree.map(lambda x: x[:preset.n_static], worlds), train.env.n_stations, preset.static,
-                      fast_compile=preset.fast_compile, objective=objective)
+        for j, name in enumerate((label, label + SAMPLED)):
+            bounds[name] = np.stack([s[j][0] for s in scored])
+            low[name] = np.asarray([s[j][1] for s in scored])
+    compared = {}
+    for d in setup.args.compare:
+        r = load_trained(Path(d), "comm")
+        if (r.config.env.n_stations, r.config.env.n_emitters) != (train.env.n_stations, train.env.n_emitters):
+            raise UsageError(f"compare: {d} has {r.config.env.n_stations} stations and {r.config.env.n_emitters} "
+                             f"emitters, the experiment {train.env.n_stations} and {train.env.n_emitters}")
+        g, st, _, _ = scored_episodes(preset, r, world, worlds, key)
+        for suffix, (b, lo) in (("", g), (SAMPLED, st)):
+            bounds[f"{d}{suffix}"], low[f"{d}{suffix}"] = b[None], np.asarray([lo])
+        compared[d] = dict(seed=r.seed, config=config_to_dict(r.config))
+    suite_key = dict(world="default", n_emitters=world.n_emitters, L=train.env.n_stations, n=preset.n_static,
+                     budget=dataclasses.asdict(preset.static), methods=METHODS, objective=objective,
+                     fast=preset.fast_compile)
+    suite = suite_cached(setup.cache, suite_key, jax.tree.map(lambda x: x[:preset.n_static], worlds),
+                         train.env.n_stations, preset.static, METHODS, fast_compile=preset.fast_compile,
+                         objective=objective)
     for m in METHODS:
         st = suite[m].stations  # [keys, L, 2] (random placement: [keys, S, L, 2])
         b = episode_bounds(world, st.reshape((-1,) + st.shape[-2:]), preset.fast_compile)
         bounds[m] = b.reshape(st.shape[0], -1, b.shape[-1])
         low[m] = suite[m].in_low_snr.reshape(st.shape[0], -1).astype(np.float64).mean(-1)
     oracle_best = float(np.min(suite[ORACLE].bound_true))
-    order = [AGENTS, NAIVE, AGENTS + SAMPLED, NAIVE + SAMPLED, *[m for m in METHODS if m != ORACLE],
+    extra = [f"{d}{suffix}" for d in compared for suffix in ("", SAMPLED)]
+    order = [AGENTS, NAIVE, AGENTS + SAMPLED, NAIVE + SAMPLED, *extra, *[m for m in METHODS if m != ORACLE],
              RANDOM_POLICY, ORACLE]
-    units = {RANDOM_POLICY: "seed (the first's starts)"} | {k: "seeds" for k in order[:4]}
+    units = ({RANDOM_POLICY: "seed (the first's starts)"} | {k: "seeds" for k in order[:4]}
+             | {k: "run" for k in extra})
     methods = {m: bounds_row(bounds[m], objective, oracle_best, low[m], units.get(m, "optimiser keys"))
                for m in order}
     per_seed = {k: methods[k]["per_unit_combined_m"] for k in order[:4]}
@@ -227,9 +262,9 @@ def main(argv=None) -> dict:
                   methods=methods, oracle_best_m=oracle_best,
                   messages_vs_naive=stats.welch(per_seed[AGENTS], per_seed[NAIVE]),
                   messages_vs_naive_stochastic=stats.welch(per_seed[AGENTS + SAMPLED], per_seed[NAIVE + SAMPLED]),
-                  tradeoff=tradeoff(preset, world),
+                  tradeoff=tradeoff(preset, world), compared=compared or None,
                   suite_wall_s={m: dict(compile=suite[m].compile_s, run=suite[m].run_s) for m in METHODS})
-    plot(out / f"{NAME}.png", world, result, agents_final)
+    plot(out / f"{NAME}.png", world, result, finals)
     result["wall_s"] = time.perf_counter() - t0
     return cli.write_results(out, NAME, result, table(result), result["wall_s"])
 
