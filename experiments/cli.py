@@ -36,9 +36,10 @@ class Setup(NamedTuple):
 
 def parse(description: str, argv=None, *, seeds: bool = False, seed: Optional[str] = None,
           extra: Optional[Callable[[argparse.ArgumentParser], object]] = None,
-          presets: Optional[Dict[str, ExperimentPreset]] = None) -> Setup:
+          presets: Optional[Dict[str, ExperimentPreset]] = None, compare: Optional[str] = None) -> Setup:
     """Parse an experiment's command line: ``--preset``, ``--out``, ``--cache``, ``--runs``, and
-    ``--seeds`` (``seeds``) and / or ``--seed`` (``seed``: its help text), plus what ``extra(parser)``
+    ``--seeds`` (``seeds``) and / or ``--seed`` (``seed``: its help text), ``--compare RUN_DIR ...``
+    (``compare``: its help text; ``args.compare``, default empty), plus what ``extra(parser)``
     adds; create the directories. ``presets``: the experiment presets ``--preset`` names
     (default :data:`~experiments.presets.EXPERIMENT_PRESETS`).
     :attr:`Setup.seeds` is ``--seeds`` (or the preset's) where there is ``--seeds``, else
@@ -54,6 +55,8 @@ def parse(description: str, argv=None, *, seeds: bool = False, seed: Optional[st
         p.add_argument("--seeds", type=ranged(int, *INT32_SEED), nargs="+", default=None, help="training seeds (default: the preset's)")
     if seed is not None:
         p.add_argument("--seed", type=ranged(int, *INT32_SEED), default=0, help=seed)
+    if compare is not None:
+        p.add_argument("--compare", nargs="+", default=[], metavar="RUN_DIR", help=compare)
     if extra is not None:
         extra(p)
     args = p.parse_args(argv)

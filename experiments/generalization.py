@@ -173,8 +173,7 @@ def plot_maps(path: Path, maps, agents_st: np.ndarray, search_st: np.ndarray, or
 
 def main(argv=None) -> dict:
     setup = cli.parse(__doc__.split("\n\n")[0], argv, seeds=True, presets=GENERALIZATION_PRESETS,
-                      extra=lambda p: p.add_argument("--compare", nargs="+", default=[], metavar="RUN_DIR",
-                                                     help="other run directories to score on the same maps"))
+                      compare="other run directories to score on the same maps")
     preset, out = setup.preset, setup.out
     t0 = time.perf_counter()
     runs = {AGENTS: setup.trained("comm"), NAIVE: setup.trained("naive")}

@@ -201,8 +201,7 @@ def scored_episodes(preset: ExperimentPreset, run, world: World, worlds, key):
 
 def main(argv=None) -> dict:
     setup = cli.parse(__doc__.split("\n\n")[0], argv, seeds=True, presets=MULTI_EMITTER_PRESETS,
-                      extra=lambda p: p.add_argument("--compare", nargs="+", default=[], metavar="RUN_DIR",
-                                                     help="other run directories to score on the same starts"))
+                      compare="other run directories to score on the same starts")
     preset, out = setup.preset, setup.out
     t0 = time.perf_counter()
     train = preset.train
