@@ -70,6 +70,7 @@ NAME = "multi_emitter"
 AGENTS, NAIVE = VARIANT_LABELS["comm"], VARIANT_LABELS["naive"]
 SAMPLED = " (stochastic policy)"  # the agents' sampled actions and messages, as in training
 RANDOM_POLICY = "random policy"
+COMPARED = "compared runs, pooled"  # the --compare runs as one group (two or more)
 TRADEOFF_SEED = 5  # optimiser key of the trade-off geometries
 
 MULTI_EMITTER_PRESETS: Dict[str, ExperimentPreset] = {p.name: p for p in (
@@ -138,11 +139,11 @@ def table(result: dict) -> str:
         per = " | ".join(fmt(e) for e in r["emitters_m"])
         lines.append(f"| {name} | {fmt(r['combined_m'])} | {per} | {fmt(r['worst_m'])} | "
                      f"{r['ratio_to_oracle']:.3f} | {r['in_low_snr']:.3f} | {r['n']} {r['unit']} |")
-    def welch_line(what, w):
+    def welch_line(label, w):
         p = "n/a" if w["p"] is None else f"{w['p']:.3g}"
-        return (f"- messages vs naive, {what}, combined bound, seeds as the unit: {w['difference']:+.3f} ± "
+        return (f"- {label}, combined bound, runs (one per seed) as the unit: {w['difference']:+.3f} ± "
                 f"{w['standard_error']:.3f} m, Welch p = {p} "
-                f"({'significant' if w['significant'] else 'not significant'}, {w['n_a']} + {w['n_b']} seeds)")
+                f"({'significant' if w['significant'] else 'not significant'}, {w['n_a']} + {w['n_b']} runs)")
     lines += ["", f"Map: the default map with {H} emitters at {result['emitters_m']} m "
               f"({result['n_stations']} stations, {result['t_max']} steps, objective "
               f"'{result['objective']}'). Agents: {result['episodes']} evaluation episodes per seed, "
@@ -152,8 +153,10 @@ def table(result: dict) -> str:
               "Placements: mean ± s.e. over optimiser keys; the ratio is to the best oracle run "
               f"({result['oracle_best_m']:.3f} m).",
               "",
-              welch_line("greedy", result["messages_vs_naive"]),
-              welch_line("stochastic policies", result["messages_vs_naive_stochastic"]),
+              welch_line("messages vs naive, greedy", result["messages_vs_naive"]),
+              welch_line("messages vs naive, stochastic policies", result["messages_vs_naive_stochastic"]),
+              *[welch_line(f"compared runs {vs}, {what}", w)
+                for what, tests in (result.get("compared_group") or {}).items() for vs, w in tests.items()],
               "", "Trade-off (oracle geometries, each scored for every emitter):", "",
               "| geometry | combined (m) | " + head + " |", "| --- | --- | " + "--- | " * H]
     for name, r in result["tradeoff"].items():
@@ -235,6 +238,10 @@ def main(argv=None) -> dict:
         for suffix, (b, lo) in (("", g), (SAMPLED, st)):
             bounds[f"{d}{suffix}"], low[f"{d}{suffix}"] = b[None], np.asarray([lo])
         compared[d] = dict(seed=r.seed, config=config_to_dict(r.config))
+    if len(compared) > 1:  # the compared runs as one group, runs as the unit
+        for suffix in ("", SAMPLED):
+            bounds[COMPARED + suffix] = np.concatenate([bounds[f"{d}{suffix}"] for d in compared])
+            low[COMPARED + suffix] = np.concatenate([low[f"{d}{suffix}"] for d in compared])
     suite_key = dict(world="default", n_emitters=world.n_emitters, L=train.env.n_stations, n=preset.n_static,
                      budget=dataclasses.asdict(preset.static), methods=METHODS, objective=objective,
                      fast=preset.fast_compile)
@@ -248,20 +255,26 @@ def main(argv=None) -> dict:
         low[m] = suite[m].in_low_snr.reshape(st.shape[0], -1).astype(np.float64).mean(-1)
     oracle_best = float(np.min(suite[ORACLE].bound_true))
     extra = [f"{d}{suffix}" for d in compared for suffix in ("", SAMPLED)]
+    extra += [COMPARED, COMPARED + SAMPLED] if len(compared) > 1 else []
     order = [AGENTS, NAIVE, AGENTS + SAMPLED, NAIVE + SAMPLED, *extra, *[m for m in METHODS if m != ORACLE],
              RANDOM_POLICY, ORACLE]
     units = ({RANDOM_POLICY: "seed (the first's starts)"} | {k: "seeds" for k in order[:4]}
-             | {k: "run" for k in extra})
+             | {k: "run" for k in extra} | {COMPARED: "runs", COMPARED + SAMPLED: "runs"})
     methods = {m: bounds_row(bounds[m], objective, oracle_best, low[m], units.get(m, "optimiser keys"))
                for m in order}
     per_seed = {k: methods[k]["per_unit_combined_m"] for k in order[:4]}
+    group = {}
+    if len(compared) > 1:
+        for suffix, what in (("", "greedy"), (SAMPLED, "stochastic")):
+            runs_ = methods[COMPARED + suffix]["per_unit_combined_m"]
+            group[what] = {f"minus {k}": stats.welch(runs_, per_seed[k + suffix]) for k in (AGENTS, NAIVE)}
     result = dict(cli.meta(preset, experiment=NAME, seeds_used=list(setup.seeds)), n_emitters=world.n_emitters,
                   emitters_m=np.asarray(world.emitters).tolist(), n_stations=train.env.n_stations,
                   t_max=train.env.t_max, objective=objective, episodes=n, seeds=list(setup.seeds),
                   methods=methods, oracle_best_m=oracle_best,
                   messages_vs_naive=stats.welch(per_seed[AGENTS], per_seed[NAIVE]),
                   messages_vs_naive_stochastic=stats.welch(per_seed[AGENTS + SAMPLED], per_seed[NAIVE + SAMPLED]),
-                  tradeoff=tradeoff(preset, world), compared=compared or None,
+                  tradeoff=tradeoff(preset, world), compared=compared or None, compared_group=group or None,
                   suite_wall_s={m: dict(compile=suite[m].compile_s, run=suite[m].run_s) for m in METHODS})
     plot(out / f"{NAME}.png", world, result, finals)
     result["wall_s"] = time.perf_counter() - t0
