@@ -16,7 +16,8 @@ float32 accurate (positions are O(1e4) m, never O(1e7)).
 
 The world (paper section 4.1) is :class:`World`: a square map with an emitter, a forbidden
 disc around it, free-space path loss, and a smooth low-SNR noise field made of anisotropic
-bumps in dB.
+bumps in dB; ``World.with_emitters`` / ``World.default(n_emitters)`` add further emitters, each
+with its own disc and known waveform.
 
 Several emitters (the paper's eq. 1 with H transmitters) live in :class:`MultiScenario` with an
 explicit emitter axis (``emitters [H, 2]``, ``waveforms [H, J, K]``, ``gains [L, H]``) and the
