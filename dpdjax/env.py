@@ -395,8 +395,13 @@ class LocationEnv:
         """The error bound of the true scenario under the configured system, m.  [] (H emitters:
         their bounds, each capped at ``bound_cap``, combined by ``emitter_reward``)."""
         if self._multi:
-            return combine_bounds(error_bounds_multi(truth), self.config.emitter_reward, self.config.bound_cap)
+            return self.combine(error_bounds_multi(truth))
         return self._bound(truth)
+
+    def combine(self, emitter_bounds: Array) -> Array:
+        """Per-emitter bounds [H] m -> the reward's bound [] m (each capped at ``bound_cap``,
+        combined by ``emitter_reward``)."""
+        return combine_bounds(emitter_bounds, self.config.emitter_reward, self.config.bound_cap)
 
     def sense(self, key: Array, world: World, truth: Scenario) -> Tuple[Array, Scenario]:
         """Sample what the stations intercept in the true scenario and what they know
@@ -517,7 +522,8 @@ class LocationEnv:
         u, known = self.sense(key, world, truth)
         estimate = self.track(u, known, state.estimate, world)
         t = state.t + 1
-        bound = self.bound(truth)
+        emitter_bounds = error_bounds_multi(truth) if self._multi else None  # [H] m, computed once
+        bound = self.bound(truth) if emitter_bounds is None else self.combine(emitter_bounds)
         new_state = EnvState(stations=stations, estimate=estimate, t=t, bound=bound,
                              clear_level=self.clear_level(u, known, t, estimate, world, state.clear_level))
         obs = self.observe(u, known, t, estimate, world, state.clear_level)
@@ -530,7 +536,7 @@ class LocationEnv:
             "in_low_snr": world.in_low_snr(stations),
         }
         if self._multi:
-            info["emitter_bounds"] = error_bounds_multi(truth)  # [H] m
+            info["emitter_bounds"] = emitter_bounds
         return obs, new_state, self.reward(bound), done, info
 
 
