@@ -25,7 +25,7 @@ smoke: $(STAMP)
 	$(BIN)/python -m dpdjax.train --preset smoke --seed $(SEED) --out runs/smoke
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile tests
+	$(BIN)/python tests/run_suite.py tests
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.run
