@@ -226,6 +226,13 @@ GENERAL_PRESETS = {3: "general", 4: "general_l4", 5: "general_l5"}  # station co
 PRESETS.update({name: Preset(name, _general_config(L), _PAPER_HPARAMS,
                              description=f"{L} stations on maps never seen: random regions and emitter")
                 for L, name in GENERAL_PRESETS.items()})
+# The generalist with the sense-and-search rule as one more action (EnvConfig.rule_action): each
+# station may do what the rule does, and sees the rule's proposed move; learning has to find
+# where to depart from it.
+PRESETS["general_guided"] = Preset(
+    "general_guided", dataclasses.replace(PRESETS["general"].config, env=dataclasses.replace(
+        PRESETS["general"].config.env, rule_action=True)), _PAPER_HPARAMS,
+    description="general with the sense-and-search rule's move as one more action")
 PRESETS["general_quick"] = Preset(
     "general_quick", dataclasses.replace(PRESETS["quick"].config, env=dataclasses.replace(
         PRESETS["quick"].config.env, share_estimate=True, measured_rise=True).fast(), random_worlds=True, random_emitter=True,

@@ -18,7 +18,9 @@
   signals: a whole-map grid search at reset, then warm-started Newton steps each step.
   Nothing in the observations is computed from the true emitter or the noise field.
   Options for maps never seen (the ``general`` presets): ``share_estimate`` broadcasts the
-  central estimate to every station, ``measured_rise`` adds each station's measured noise rise.
+  central estimate to every station, ``measured_rise`` adds each station's measured noise rise,
+  ``rule_action`` adds one action, "do what the sense-and-search rule does" (:mod:`dpdjax.rule`,
+  run on the observations), and the rule's proposed move to every station's features.
 * Location systems (``EnvConfig.system``, docs/design.md section 4b): "dpd" (the paper's: known
   waveform and transmit time), "dpd_unknown_t0" (a fresh unknown transmit time at every
   interception; the central station estimates position and t0 jointly) and "aoa" (bearings
@@ -55,11 +57,13 @@ from dpdjax.estimator import (DERIVATIVES, bearing_cosine, estimate_from_statist
                               refine, refine_each)
 from dpdjax.fastmath import check_trig
 from dpdjax.physics import MultiScenario, Scenario, World, effective_energy, sample_statistic, sample_statistic_multi
+from dpdjax.rule import SearchState, decide, init_search
 
 Array = jax.Array
 
 N_AGENT_FEATURES = 7  # with one emitter: 5 + 2 per emitter (its SNR and bearing cosine)
 N_SHARED_FEATURES = 2  # per emitter: (estimate - station) / h with ``share_estimate``
+N_RULE_FEATURES = 2  # with ``rule_action``: the rule's proposed move / the longest move
 # The environment's fast path: polynomial phase factors and the closed-form Newton step
 # (benchmarks/breakdown.py times each against the reference; tests/test_fast_kernels.py compares).
 FAST_KERNELS = dict(trig="polynomial", tracker_derivatives="closed_form", materialize=True)
@@ -107,6 +111,13 @@ class EnvConfig:
       emitter_reward: how the H per-emitter bounds make the reward's bound
         (:func:`dpdjax.crlb.combine_bounds`): "mean" (default, r = -mean_h log10 B_h) or
         "worst" (r = -max_h log10 B_h). No effect for H = 1.
+      rule_action: one more action (the last, index ``n_actions - 1``): the move the
+        sense-and-search rule (:func:`dpdjax.rule.decide`) chooses for that station, the rule
+        run on the observations every step exactly as the baseline
+        :func:`dpdjax.baselines.adaptive.sense_and_search` runs it (its memory in
+        ``EnvState.rule``); every station's features end with the rule's proposed move /
+        max(distances) (two more features). A policy that always takes it is that baseline. One
+        emitter only.
 
     ``EnvConfig().fast()`` is the same environment with the fast kernels
     (:data:`FAST_KERNELS`): the same model and observations to rounding, not the same bits.
@@ -130,6 +141,7 @@ class EnvConfig:
     measured_rise: bool = False
     n_emitters: int = 1
     emitter_reward: str = "mean"
+    rule_action: bool = False
 
     def __post_init__(self):
         def bad(field, msg):
@@ -158,7 +170,7 @@ class EnvConfig:
         if not (isinstance(self.reset_refine, int) and self.reset_refine >= 0):
             bad("reset_refine", f"must be an integer >= 0, got {self.reset_refine!r}")
         systems.check_system(self.system)
-        for name in ("share_estimate", "measured_rise"):
+        for name in ("share_estimate", "measured_rise", "rule_action"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, f"must be True or False, got {getattr(self, name)!r}")
         if not (isinstance(self.n_emitters, int) and not isinstance(self.n_emitters, bool) and self.n_emitters >= 1):
@@ -169,6 +181,8 @@ class EnvConfig:
             bad("system", f"several emitters (n_emitters = {self.n_emitters}) need system 'dpd', got {self.system!r}")
         if self.n_emitters > 1 and self.measured_rise:
             bad("measured_rise", f"is for one emitter, got n_emitters = {self.n_emitters}")
+        if self.n_emitters > 1 and self.rule_action:
+            bad("rule_action", f"is for one emitter, got n_emitters = {self.n_emitters}")
 
     def fast(self) -> "EnvConfig":
         """This configuration with the fast kernels (:data:`FAST_KERNELS`)."""
@@ -176,13 +190,18 @@ class EnvConfig:
 
     @property
     def n_actions(self) -> int:
+        return self.n_moves + int(self.rule_action)
+
+    @property
+    def n_moves(self) -> int:
+        """Actions that are moves (stay included): rows of :func:`action_displacements`."""
         return 1 + self.n_directions * len(self.distances)
 
     @property
     def agent_obs_size(self) -> int:
         H = self.n_emitters
         return (N_AGENT_FEATURES + 2 * (H - 1) + (N_SHARED_FEATURES * H if self.share_estimate else 0)
-                + int(self.measured_rise))
+                + int(self.measured_rise) + N_RULE_FEATURES * int(self.rule_action))
 
     @property
     def central_obs_size(self) -> int:
@@ -208,6 +227,9 @@ class EnvState:
         :func:`dpdjax.crlb.combine_bounds`).
       clear_level: [] dB, with ``measured_rise``: the largest free-space-corrected SNR measured
         so far (None otherwise).
+      rule: with ``rule_action``: the sense-and-search rule's memory (None otherwise).
+      rule_actions: [L] int32, with ``rule_action``: the moves the rule proposes for the next
+        step (what the rule action does; None otherwise).
     """
 
     stations: Array
@@ -215,6 +237,8 @@ class EnvState:
     t: Array
     bound: Array
     clear_level: Array | None = None
+    rule: SearchState | None = None
+    rule_actions: Array | None = None
 
 
 @struct.dataclass
@@ -225,7 +249,8 @@ class Observation:
       agents: [L, F] per-station features: x/h, y/h (h = half extent), t/t_max, received SNR
         estimate (dB/20), direction-cosine estimate, cos and sin of the array axis; with
         ``share_estimate``, then (estimate - station) / h; with ``measured_rise``, then the
-        measured noise rise / 20 (F = 7 + 2 share_estimate + measured_rise). With H emitters
+        measured noise rise / 20; with ``rule_action``, then the rule's proposed move / the
+        longest move (F = 7 + 2 share_estimate + measured_rise + 2 rule_action). With H emitters
         the SNR and the direction cosine are per emitter (H columns each) and the shared
         estimates are 2H columns (F = 5 + 2H + 2H share_estimate).
       central: [L*F + 2H] the central station's input: all stations' features and the DPD
@@ -250,7 +275,8 @@ def materialized(fn):
 
 
 def action_displacements(config: EnvConfig) -> Array:
-    """Displacement of every action.  [A, 2] m (row 0 is stay)."""
+    """Displacement of every move action.  [n_moves, 2] m (row 0 is stay; ``rule_action``'s
+    extra action is not a fixed move)."""
     ang = 2 * jnp.pi * jnp.arange(config.n_directions) / config.n_directions
     unit = jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)  # [D, 2]
     dist = jnp.asarray(config.distances)
@@ -384,8 +410,25 @@ class LocationEnv:
         return (known_multi_scenario if self._multi else known_scenario)(world, stations, noise_hat)
 
     def move(self, stations: Array, actions: Array, world: World) -> Array:
-        """Apply discrete actions [L] int to stations [L, 2]; end positions made feasible."""
+        """Apply discrete move actions [L] int to stations [L, 2]; end positions made feasible."""
         return world.project(stations + self._moves[actions].astype(stations.dtype))
+
+    @property
+    def rule_index(self) -> int:
+        """The rule action's index (``rule_action``): the last action."""
+        return self.config.n_moves
+
+    def guide(self, memory: SearchState, obs: Observation, world: World) -> Tuple[SearchState, Observation, Array]:
+        """With ``rule_action``: the sense-and-search rule's decision on the observation (read as
+        :func:`dpdjax.baselines.adaptive.search_step` reads it), the observation with the rule's
+        proposed moves appended to every station's features, and those moves [L] int32."""
+        h = world.half_extent
+        memory, proposal = decide(memory, obs.agents[:, 0:2] * h, obs.agents[:, 3] * 20.0, obs.central[-2:] * h,
+                                  self._moves, forbidden_radius=world.forbidden_radius)
+        move = self._moves[proposal] / max(self.config.distances)
+        agents = jnp.concatenate([obs.agents, move.astype(obs.agents.dtype)], axis=-1)
+        central = jnp.concatenate([agents.ravel(), obs.central[-2:]])
+        return memory, Observation(agents=agents, central=central), proposal
 
     def reward(self, bound: Array) -> Array:
         """r = -log10(min(bound, cap) / 1 m)."""
@@ -512,11 +555,17 @@ class LocationEnv:
         t = jnp.zeros((), jnp.int32)
         state = EnvState(stations=stations, estimate=estimate, t=t, bound=self.bound(truth),
                          clear_level=self.clear_level(u, known, t, estimate, world))
-        return self.observe(u, known, t, estimate, world), state
+        obs = self.observe(u, known, t, estimate, world)
+        if self.config.rule_action:
+            memory, obs, proposal = self.guide(init_search(self.config.n_stations), obs, world)
+            state = state.replace(rule=memory, rule_actions=proposal)
+        return obs, state
 
     def step(self, key: Array, state: EnvState, actions: Array, params: EnvParams
              ) -> Tuple[Observation, EnvState, Array, Array, Dict[str, Array]]:
         world = params.world
+        if self.config.rule_action:
+            actions = jnp.where(actions == self.rule_index, state.rule_actions, actions)
         stations = self.move(state.stations, actions, world)
         truth = self.truth(world, stations)
         u, known = self.sense(key, world, truth)
@@ -527,6 +576,9 @@ class LocationEnv:
         new_state = EnvState(stations=stations, estimate=estimate, t=t, bound=bound,
                              clear_level=self.clear_level(u, known, t, estimate, world, state.clear_level))
         obs = self.observe(u, known, t, estimate, world, state.clear_level)
+        if self.config.rule_action:
+            memory, obs, proposal = self.guide(state.rule, obs, world)
+            new_state = new_state.replace(rule=memory, rule_actions=proposal)
         done = t >= self.config.t_max
         error = (jnp.mean(jnp.linalg.norm(estimate - world.emitters, axis=-1)) if self._multi  # mean over emitters
                  else jnp.linalg.norm(estimate - world.emitter))

@@ -147,6 +147,7 @@ def test_no_preset_observes_the_truth(preset):
     same intercepted statistics are identical whatever the true emitter, noise field and gains
     (another world's), and finite although the knowledge carries NaN placeholders."""
     from dpdjax.config import PRESETS
+    from dpdjax.rule import init_search
     from dpdjax.train import make_components, sample_env_params
     cfg = PRESETS[preset].config
     parts = make_components(cfg)
@@ -162,6 +163,8 @@ def test_no_preset_observes_the_truth(preset):
     def view(truth_world, u, nh, estimate):
         known = env.known(truth_world, stations, nh)  # default placeholders: NaN
         obs = env.observe(u, known, jnp.array(1), estimate, truth_world)
+        if cfg.env.rule_action:  # the rule's proposal, appended to the features, reads the observation
+            _, obs, _ = env.guide(init_search(cfg.env.n_stations), obs, truth_world)
         return obs.agents, obs.central, env.track(u, known, estimate, truth_world), known.emitters if H > 1 else known.emitter
 
     @jax.jit  # one program per preset: sense in the true world, then view it from both worlds

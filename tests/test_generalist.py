@@ -15,7 +15,7 @@ from dpdjax.baselines.adaptive import SearchConfig, init_search, ring_slots, sea
 from dpdjax.baselines.gradient import analytic_optimum_bound
 from dpdjax.cli import evaluate_main
 from dpdjax.config import GENERAL_PRESETS, PRESETS, TrainConfig
-from dpdjax.env import EnvConfig, EnvParams, LocationEnv
+from dpdjax.env import EnvConfig, EnvParams, LocationEnv, action_displacements
 from dpdjax.errors import UsageError
 from dpdjax.evaluation import heldout_worlds
 from dpdjax.maps import save_world_json
@@ -303,3 +303,57 @@ def test_evaluate_refuses_a_map_for_another_station_count(tiny_run, tmp_path, ca
     assert evaluate_main(["--run", str(tiny_run), "--map", str(bad), "--out", str(tmp_path / "ev")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "forbidden_radius_m" in err[0]
+
+
+# ---------------------------------------------------------------------------------------
+# THE RULE AS AN ACTION (EnvConfig.rule_action)
+# ---------------------------------------------------------------------------------------
+def test_always_taking_the_rule_action_is_sense_and_search():
+    """A policy that always takes the rule action moves every station exactly as the
+    sense-and-search baseline does, on the same starts and noise (same key): the same stations,
+    bounds and estimates at every step; the features end with the rule's proposed move."""
+    from dpdjax.baselines.adaptive import policy_rollout
+    base = dataclasses.replace(PRESETS["general"].config.env, t_max=30)
+    plain, guided = LocationEnv(base), LocationEnv(dataclasses.replace(base, rule_action=True))
+    assert guided.config.n_actions == plain.config.n_actions + 1 == guided.rule_index + 1
+    assert guided.config.agent_obs_size == plain.config.agent_obs_size + 2
+    maps = EnvParams(world=heldout_worlds(8, **PRESETS["general"].config.map_kwargs))
+    key = jax.random.PRNGKey(11)
+    L = base.n_stations
+    always = lambda m, o: (m, jnp.full((L,), guided.rule_index, jnp.int32))
+    run = jax.jit(lambda w, k: (sense_and_search(plain, w, k, n_envs=8),
+                                policy_rollout(guided, w, k, n_envs=8, init=lambda: 0, step=always)))
+    rule, agents = run(maps, key)
+    np.testing.assert_array_equal(agents.stations, rule.stations)
+    np.testing.assert_array_equal(agents.bounds, rule.bounds)
+    np.testing.assert_array_equal(agents.estimate_error, rule.estimate_error)
+    assert float(np.abs(np.diff(np.asarray(rule.stations), axis=0)).max()) > 100.0  # the stations did move
+    # the proposal in the observation is the move the rule action makes
+    obs, state = guided.reset(jax.random.PRNGKey(1), jax.tree.map(lambda x: x[0], maps))
+    moves = np.asarray(action_displacements(guided.config))
+    np.testing.assert_allclose(np.asarray(obs.agents[:, -2:]) * max(base.distances),
+                               moves[np.asarray(state.rule_actions)], atol=1e-3)
+
+
+def test_rule_action_mixes_with_moves_and_names_its_field():
+    """A move action is still that move with rule_action on (the rule's memory goes on from
+    what it observes), and the option's errors name the field."""
+    base = dataclasses.replace(PRESETS["general"].config.env, t_max=5)
+    plain, guided = LocationEnv(base), LocationEnv(dataclasses.replace(base, rule_action=True))
+    params = EnvParams(world=jax.tree.map(lambda x: x[0], heldout_worlds(1, **PRESETS["general"].config.map_kwargs)))
+    k0, k1 = jax.random.PRNGKey(3), jax.random.PRNGKey(4)
+    _, s_plain = plain.reset(k0, params)
+    _, s_guided = guided.reset(k0, params)
+    a = jnp.array([5, 0, 12], jnp.int32)
+    o1, n1, r1, _, _ = plain.step(k1, s_plain, a, params)
+    o2, n2, r2, _, _ = guided.step(k1, s_guided, a, params)
+    np.testing.assert_array_equal(n1.stations, n2.stations)
+    np.testing.assert_array_equal(r1, r2)
+    np.testing.assert_array_equal(o1.agents, o2.agents[:, :-2])
+    mixed = guided.step(k1, s_guided, jnp.array([guided.rule_index, 0, 12], jnp.int32), params)[1]
+    expect = guided.move(s_guided.stations, jnp.array([int(s_guided.rule_actions[0]), 0, 12]), params.world)
+    np.testing.assert_array_equal(mixed.stations, expect)
+    with pytest.raises(ValueError, match="rule_action"):
+        EnvConfig(rule_action=1)
+    with pytest.raises(ValueError, match="rule_action"):
+        EnvConfig(n_stations=4, n_emitters=2, rule_action=True)
