@@ -90,6 +90,11 @@ class TrainConfig:
       decoder_input: what the IB decoder q(a^v | m_c, .) sees of a vice station: "observation"
         (its current observation o^v, the default) or "history" (its actor's GRU state, a
         summary of the history rho^v, as eq. 22 writes it).
+      rule_prior: the actor's initial logit of the rule action (``env.rule_action``; 0: none):
+        the last layer's bias starts at this value for that action and 0 for the moves, so the
+        initial policy takes the rule's move with probability e^b / (e^b + n_moves) and the
+        initial greedy policy is the sense-and-search rule; learning moves the bias like any
+        other parameter.
     """
 
     env: EnvConfig = EnvConfig()
@@ -112,6 +117,7 @@ class TrainConfig:
     vice_ids: bool = True
     dueling: bool = True
     decoder_input: str = "observation"
+    rule_prior: float = 0.0
 
     def __post_init__(self):
         def bad(field, msg):
@@ -143,6 +149,11 @@ class TrainConfig:
             bad("ring_regions", "needs random_worlds=True")
         if not isinstance(self.env, EnvConfig):
             bad("env", f"must be an EnvConfig, got {type(self.env).__name__}")
+        if not (isinstance(self.rule_prior, (int, float)) and not isinstance(self.rule_prior, bool)
+                and 0.0 <= self.rule_prior <= 20.0):
+            bad("rule_prior", f"must be a number in [0, 20], got {self.rule_prior!r}")
+        if self.rule_prior and not self.env.rule_action:
+            bad("rule_prior", "needs env.rule_action=True")
         if self.random_worlds and self.env.n_emitters > 1:
             bad("random_worlds", f"draws maps with one emitter, got env.n_emitters = {self.env.n_emitters}")
 
@@ -233,6 +244,11 @@ PRESETS["general_guided"] = Preset(
     "general_guided", dataclasses.replace(PRESETS["general"].config, env=dataclasses.replace(
         PRESETS["general"].config.env, rule_action=True)), _PAPER_HPARAMS,
     description="general with the sense-and-search rule's move as one more action")
+# The same, starting from the rule: the actor's initial logit of the rule action is 5, so the
+# initial policy takes it with probability 0.82 and the initial greedy policy is the rule.
+PRESETS["general_guided_prior"] = Preset(
+    "general_guided_prior", dataclasses.replace(PRESETS["general_guided"].config, rule_prior=5.0), _PAPER_HPARAMS,
+    description="general_guided with the policy started on the rule (rule_prior 5)")
 PRESETS["general_quick"] = Preset(
     "general_quick", dataclasses.replace(PRESETS["quick"].config, env=dataclasses.replace(
         PRESETS["quick"].config.env, share_estimate=True, measured_rise=True).fast(), random_worlds=True, random_emitter=True,

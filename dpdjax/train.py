@@ -98,8 +98,9 @@ def make_components(config: TrainConfig, mesh: Mesh | None = None) -> Components
     check_divisible(config.n_envs // config.n_minibatches, mesh, "n_minibatches")
     check_divisible(config.eval_episodes, mesh, "eval_episodes")
     env = LocationEnv(config.env)
+    actor_bias = ((0.0,) * config.env.n_moves + (float(config.rule_prior),)) if config.rule_prior else ()
     nets = make_networks(n_actions=config.env.n_actions, hidden=config.hidden, message_dim=config.message_dim,
-                         dueling=config.dueling)
+                         dueling=config.dueling, actor_bias=actor_bias)
     return Components(config=config, env=env, nets=nets, mesh=mesh)
 
 

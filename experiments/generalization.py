@@ -127,6 +127,18 @@ def table(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def compared_group(compared: dict, agents_per_seed: list, search_ratio: np.ndarray) -> dict | None:
+    """The ``--compare`` runs as one group: against the agents with messages (runs as the unit,
+    Welch) and against sense and search (the group's mean ratio per map, paired by map)."""
+    if not compared:
+        return None
+    per_map = np.mean([c["ratios"] for c in compared.values()], axis=0)
+    return dict(runs=compared, minus_agents=stats.welch([c["ratio_mean"] for c in compared.values()], agents_per_seed),
+                ratio_mean=float(per_map.mean()), ratio_median=float(np.median(per_map)),
+                ratio_p90=float(np.percentile(per_map, 90)),
+                minus_search_paired=stats.paired(per_map, search_ratio))
+
+
 def compared_lines(result: dict) -> list:
     c = result.get("compared")
     if not c:
@@ -134,9 +146,18 @@ def compared_lines(result: dict) -> list:
     w = c["minus_agents"]
     p = "n/a" if w["p"] is None else f"{w['p']:.3g}"
     runs = "; ".join(f"{d}: {r['ratio_mean']:.3f}" for d, r in c["runs"].items())
-    return [f"- compared runs ({runs}) minus agents with messages, runs as the unit: "
-            f"{w['difference']:+.3f} ± {w['standard_error']:.3f}, Welch p = {p} "
-            f"({'significant' if w['significant'] else 'not significant'}, {w['n_a']} + {w['n_b']})"]
+    lines = [f"- compared runs ({runs}) minus agents with messages, runs as the unit: "
+             f"{w['difference']:+.3f} ± {w['standard_error']:.3f}, Welch p = {p} "
+             f"({'significant' if w['significant'] else 'not significant'}, {w['n_a']} + {w['n_b']})"]
+    if "minus_search_paired" in c:
+        q = c["minus_search_paired"]
+        lines.append(f"- compared runs (mean per map: ratio {c['ratio_mean']:.3f}, median {c['ratio_median']:.3f}, "
+                     f"p90 {c['ratio_p90']:.3f}) minus sense and search, paired by map: {q['difference']:+.3f} ± "
+                     f"{q['standard_error']:.3f} (p = {'n/a' if q['p'] is None else format(q['p'], '.3g')}, {q['n']} maps)")
+    fractions = [f"{r['rule_action_fraction']:.2f}" for r in c["runs"].values() if "rule_action_fraction" in r]
+    if fractions:
+        lines.append(f"- share of the compared runs' greedy decisions that took the rule action: {', '.join(fractions)}")
+    return lines
 
 
 def plot_ratios(path: Path, result: dict) -> None:
@@ -207,7 +228,10 @@ def main(argv=None) -> dict:
         ratio = np.asarray(greedy.bounds[-1], np.float64) / oracle
         compared[d] = dict(seed=r.seed, ratio_mean=float(ratio.mean()), ratio_se=stats.standard_error(ratio),
                            ratio_median=float(np.median(ratio)), final_bound_m=float(np.asarray(greedy.bounds[-1]).mean()),
-                           in_low_snr=float(np.asarray(greedy.in_low_snr[-1]).mean()), config=config_to_dict(r.config))
+                           in_low_snr=float(np.asarray(greedy.in_low_snr[-1]).mean()), config=config_to_dict(r.config),
+                           ratios=ratio.tolist())
+        if r.config.env.rule_action:  # how often the greedy policy took the rule's move
+            compared[d]["rule_action_fraction"] = float(np.mean(np.asarray(greedy.actions) == r.config.env.n_moves))
     ss = run_sense_and_search(train, maps, key, fast_compile=preset.fast_compile)
     per_map[SEARCH] = np.asarray(ss.bounds[-1], np.float64)
     low[SEARCH] = np.asarray(ss.in_low_snr[-1], np.float64).mean(-1)
@@ -229,8 +253,7 @@ def main(argv=None) -> dict:
                   methods=methods, oracle_bound_m=oracle.tolist(), per_seed_ratio=per_seed_ratio,
                   messages_vs_naive=stats.welch(per_seed_ratio[AGENTS], per_seed_ratio[NAIVE]), targets=targets,
                   runs={k: [r.source for r in v] for k, v in runs.items()},
-                  compared=dict(runs=compared, minus_agents=stats.welch([c["ratio_mean"] for c in compared.values()],
-                                                                        per_seed_ratio[AGENTS])) if compared else None,
+                  compared=compared_group(compared, per_seed_ratio[AGENTS], per_map[SEARCH] / oracle),
                   suite_wall_s={m: dict(compile=suite[m].compile_s, run=suite[m].run_s) for m in MODEL_METHODS})
     plot_ratios(out / f"{NAME}.png", result)
     plot_maps(out / f"{NAME}_maps.png", maps, trajectories[AGENTS], trajectories[SEARCH],

@@ -357,3 +357,26 @@ def test_rule_action_mixes_with_moves_and_names_its_field():
         EnvConfig(rule_action=1)
     with pytest.raises(ValueError, match="rule_action"):
         EnvConfig(n_stations=4, n_emitters=2, rule_action=True)
+
+
+def test_rule_prior_starts_the_greedy_policy_on_the_rule():
+    """TrainConfig.rule_prior: the actor's initial logit of the rule action, so the initial
+    greedy policy is sense and search (the same stations at every step on the same key); the
+    field is checked and needs the rule action."""
+    from dpdjax.config import HParams
+    from dpdjax.train import GREEDY, init_runner, rollout
+    test = PRESETS["test"].config
+    env = dataclasses.replace(PRESETS["general"].config.env, t_max=12, rule_action=True)
+    config = dataclasses.replace(test, env=env, rule_prior=5.0, random_worlds=True, random_emitter=True)
+    parts = make_components(config)
+    runner = init_runner(parts, jax.random.PRNGKey(0), HParams())
+    maps = EnvParams(world=heldout_worlds(4, **config.map_kwargs))
+    key = jax.random.PRNGKey(8)
+    agents = jax.jit(lambda p, w, k: rollout(parts, p, k, n_envs=4, mode=GREEDY, env_params=w))(runner.params, maps, key)
+    rule = jax.jit(lambda w, k: sense_and_search(parts.env, w, k, n_envs=4))(maps, key)
+    np.testing.assert_array_equal(np.asarray(agents.actions), parts.env.rule_index)
+    np.testing.assert_array_equal(agents.stations, rule.stations)
+    with pytest.raises(ValueError, match="rule_prior"):
+        dataclasses.replace(test, rule_prior=5.0)  # no rule action in that environment
+    with pytest.raises(ValueError, match="rule_prior"):
+        dataclasses.replace(config, rule_prior=-1.0)

@@ -28,6 +28,7 @@ class RecurrentHead(nn.Module):
     out: int
     out_scale: float = 1.0
     dueling: bool = False
+    out_bias: tuple = ()  # the last layer's initial bias per output (empty: zeros)
 
     @nn.compact
     def __call__(self, h, x, first):
@@ -35,7 +36,10 @@ class RecurrentHead(nn.Module):
         z = nn.relu(nn.Dense(self.hidden)(x))
         h, z = nn.GRUCell(features=self.hidden)(h, z)
         z = nn.relu(nn.Dense(self.hidden)(z))
-        y = nn.Dense(self.out + int(self.dueling), kernel_init=nn.initializers.orthogonal(self.out_scale))(z)
+        bias_init = nn.initializers.zeros_init() if not self.out_bias else (
+            lambda key, shape, dtype=jnp.float32: jnp.asarray(self.out_bias, dtype).reshape(shape))
+        y = nn.Dense(self.out + int(self.dueling), kernel_init=nn.initializers.orthogonal(self.out_scale),
+                     bias_init=bias_init)(z)
         if self.dueling:
             adv = y[..., 1:]
             y = y[..., :1] + adv - jnp.mean(adv, axis=-1, keepdims=True)
@@ -68,10 +72,12 @@ class AgentNetworks(NamedTuple):
     decoder: ActionDecoder
 
 
-def make_networks(*, n_actions: int, hidden: int, message_dim: int, dueling: bool = True) -> AgentNetworks:
-    """The four modules; ``dueling``: the critic's head as V + A - mean A (else plain Q outputs)."""
+def make_networks(*, n_actions: int, hidden: int, message_dim: int, dueling: bool = True,
+                  actor_bias: tuple = ()) -> AgentNetworks:
+    """The four modules; ``dueling``: the critic's head as V + A - mean A (else plain Q outputs);
+    ``actor_bias``: the actor's initial logits [n_actions] (empty: zeros)."""
     return AgentNetworks(
-        actor=RecurrentHead(hidden=hidden, out=n_actions, out_scale=0.01),
+        actor=RecurrentHead(hidden=hidden, out=n_actions, out_scale=0.01, out_bias=tuple(actor_bias)),
         critic=RecurrentHead(hidden=hidden, out=n_actions, out_scale=0.1, dueling=dueling),
         encoder=RecurrentHead(hidden=hidden, out=2 * message_dim, out_scale=0.1),
         decoder=ActionDecoder(hidden=hidden, n_actions=n_actions),
