@@ -249,6 +249,12 @@ PRESETS["general_guided"] = Preset(
 PRESETS["general_guided_prior"] = Preset(
     "general_guided_prior", dataclasses.replace(PRESETS["general_guided"].config, rule_prior=5.0), _PAPER_HPARAMS,
     description="general_guided with the policy started on the rule (rule_prior 5)")
+# Closer to the rule: initial logit 8 (probability 0.99 of the rule's move) and a tenth of the
+# paper presets' entropy bonus, so that exploration does not pull the policy off the rule.
+PRESETS["general_guided_strong"] = Preset(
+    "general_guided_strong", dataclasses.replace(PRESETS["general_guided"].config, rule_prior=8.0),
+    dataclasses.replace(_PAPER_HPARAMS, ent_coef=0.003),
+    description="general_guided started on the rule (rule_prior 8) with a tenth of the entropy bonus")
 PRESETS["general_quick"] = Preset(
     "general_quick", dataclasses.replace(PRESETS["quick"].config, env=dataclasses.replace(
         PRESETS["quick"].config.env, share_estimate=True, measured_rise=True).fast(), random_worlds=True, random_emitter=True,
