@@ -26,8 +26,12 @@ Agents' numbers average the seeds on each map. Messages vs naive: Welch's test w
 the unit (each seed's mean ratio over the maps). The targets (mean ratio <= 1.10; below every
 baseline by more than twice the paired standard error) are evaluated in ``targets``.
 ``--compare`` scores other trained run directories (the same station count; e.g. an earlier
-version of the preset) on the same maps: each run's mean ratio, and Welch's test of the group
-against the agents with messages, runs and seeds as the unit (``compared``).
+version of the preset) on the same maps: each run's mean ratio, and Welch's test of them all
+against the agents with messages, runs and seeds as the unit (``compared``); runs of one
+configuration (directories that differ only in ``_s<seed>``) also form a group
+(``compared.groups``) with its own Welch test and its mean ratio per map against sense and
+search, paired by map (and, with ``EnvConfig.rule_action``, how often the greedy policy took the
+rule action).
 
 Writes DIR/generalization.{json,md}, DIR/generalization.png (the ratio distributions) and
 DIR/generalization_maps.png (six held-out maps: agents' and sense and search's trajectories,
@@ -37,6 +41,7 @@ the oracle's geometry). The baselines' results are cached in CACHE (keyed by map
 from __future__ import annotations
 
 import dataclasses
+import re
 import time
 from pathlib import Path
 from typing import Dict
@@ -128,35 +133,52 @@ def table(result: dict) -> str:
 
 
 def compared_group(compared: dict, agents_per_seed: list, search_ratio: np.ndarray) -> dict | None:
-    """The ``--compare`` runs as one group: against the agents with messages (runs as the unit,
-    Welch) and against sense and search (the group's mean ratio per map, paired by map)."""
+    """The ``--compare`` runs: all of them against the agents with messages (runs as the unit,
+    Welch: ``minus_agents``), and per group of runs of one configuration (``groups``, keyed by
+    the run directory's name without its ``_s<seed>``): the same Welch test, and the group's mean
+    ratio per map against sense and search, paired by map."""
     if not compared:
         return None
-    per_map = np.mean([c["ratios"] for c in compared.values()], axis=0)
+    labels = {d: re.sub(r"_s\d+$", "", Path(d).name) for d in compared}
+    groups = {}
+    for label in dict.fromkeys(labels.values()):
+        runs = [c for d, c in compared.items() if labels[d] == label]
+        per_map = np.mean([c["ratios"] for c in runs], axis=0)
+        group = dict(runs=[d for d in compared if labels[d] == label], n_runs=len(runs),
+                     minus_agents=stats.welch([c["ratio_mean"] for c in runs], agents_per_seed),
+                     ratio_mean=float(per_map.mean()), ratio_se=stats.standard_error(per_map),
+                     ratio_median=float(np.median(per_map)), ratio_p90=float(np.percentile(per_map, 90)),
+                     in_low_snr=float(np.mean([c["in_low_snr"] for c in runs])),
+                     minus_search_paired=stats.paired(per_map, search_ratio))
+        fractions = [c["rule_action_fraction"] for c in runs if "rule_action_fraction" in c]
+        if fractions:
+            group["rule_action_fraction"] = float(np.mean(fractions))
+        groups[label] = group
     return dict(runs=compared, minus_agents=stats.welch([c["ratio_mean"] for c in compared.values()], agents_per_seed),
-                ratio_mean=float(per_map.mean()), ratio_median=float(np.median(per_map)),
-                ratio_p90=float(np.percentile(per_map, 90)),
-                minus_search_paired=stats.paired(per_map, search_ratio))
+                groups=groups)
+
+
+def _p(p) -> str:
+    return "n/a" if p is None else f"{p:.3g}"
 
 
 def compared_lines(result: dict) -> list:
     c = result.get("compared")
     if not c:
         return []
-    w = c["minus_agents"]
-    p = "n/a" if w["p"] is None else f"{w['p']:.3g}"
-    runs = "; ".join(f"{d}: {r['ratio_mean']:.3f}" for d, r in c["runs"].items())
-    lines = [f"- compared runs ({runs}) minus agents with messages, runs as the unit: "
-             f"{w['difference']:+.3f} ± {w['standard_error']:.3f}, Welch p = {p} "
-             f"({'significant' if w['significant'] else 'not significant'}, {w['n_a']} + {w['n_b']})"]
-    if "minus_search_paired" in c:
-        q = c["minus_search_paired"]
-        lines.append(f"- compared runs (mean per map: ratio {c['ratio_mean']:.3f}, median {c['ratio_median']:.3f}, "
-                     f"p90 {c['ratio_p90']:.3f}) minus sense and search, paired by map: {q['difference']:+.3f} ± "
-                     f"{q['standard_error']:.3f} (p = {'n/a' if q['p'] is None else format(q['p'], '.3g')}, {q['n']} maps)")
-    fractions = [f"{r['rule_action_fraction']:.2f}" for r in c["runs"].values() if "rule_action_fraction" in r]
-    if fractions:
-        lines.append(f"- share of the compared runs' greedy decisions that took the rule action: {', '.join(fractions)}")
+    lines = []
+    for label, g in c.get("groups", {}).items():
+        w, q = g["minus_agents"], g["minus_search_paired"]
+        per_run = ", ".join(f"{c['runs'][d]['ratio_mean']:.3f}" for d in g["runs"])
+        lines.append(f"- {label} ({g['n_runs']} runs: {per_run}; mean per map {g['ratio_mean']:.3f} ± "
+                     f"{g['ratio_se']:.3f}, median {g['ratio_median']:.3f}, p90 {g['ratio_p90']:.3f}, "
+                     f"{g['in_low_snr']:.2f} of stations in low-SNR regions): minus agents with messages, runs as "
+                     f"the unit {w['difference']:+.3f} ± {w['standard_error']:.3f}, Welch p = {_p(w['p'])} "
+                     f"({'significant' if w['significant'] else 'not significant'}, {w['n_a']} + {w['n_b']}); "
+                     f"minus sense and search, paired by map {q['difference']:+.3f} ± {q['standard_error']:.3f} "
+                     f"(p = {_p(q['p'])}, {q['n']} maps)"
+                     + (f"; greedy decisions taking the rule action {g['rule_action_fraction']:.2f}"
+                        if "rule_action_fraction" in g else ""))
     return lines
 
 

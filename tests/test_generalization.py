@@ -57,7 +57,7 @@ def test_compare_scores_other_runs_on_the_same_maps(tmp_path, cache):
     assert c["seed"] == 0 and c["ratio_mean"] > 0 and np.isfinite(c["ratio_se"])
     assert r["compared"]["minus_agents"]["n_a"] == 1 and r["compared"]["minus_agents"]["n_b"] == 2
     md = (tmp_path / "a" / "generalization.md").read_text()
-    assert "compared runs" in md and "minus sense and search, paired by map" in md
-    q = r["compared"]["minus_search_paired"]  # the group against the rule, map by map
+    assert "minus agents with messages" in md and "minus sense and search, paired by map" in md
+    q = r["compared"]["groups"]["other"]["minus_search_paired"]  # the group against the rule, map by map
     ss = np.asarray(r["methods"][g.SEARCH]["ratios"])
     assert q["n"] == r["n_maps"] and np.isclose(q["difference"], np.mean(np.asarray(c["ratios"]) - ss))
