@@ -90,6 +90,9 @@ def _child(kind: str, n_envs: int, n_stations: int, updates: int) -> Dict:
     """Run one row in a fresh interpreter; its peak RSS comes back with it."""
     cmd = [sys.executable, "-m", "benchmarks.scaling", "--one", kind, str(n_envs), str(n_stations), str(updates)]
     out = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if out.returncode == -9:  # SIGKILL: on this machine, the kernel's out-of-memory killer
+        return dict(kind=kind, n_envs=n_envs, n_stations=n_stations, t_max=T_MAX, failed="killed (SIGKILL: out of memory)",
+                    env_steps_per_s=None, seconds=None, compile_s=None, peak_rss_gib=None)
     if out.returncode != 0:
         raise RuntimeError(f"{kind} n_envs={n_envs} n_stations={n_stations} failed:\n{out.stderr[-3000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -138,14 +141,15 @@ def _cpu_name() -> str:
 
 def table(rows: List[Dict], by: str) -> str:
     head = f"| {by} | env-steps/s | seconds | compile s | peak RSS GiB |\n|---:|---:|---:|---:|---:|\n"
-    return head + "".join(f"| {r[by]:,} | {r['env_steps_per_s']:,.0f} | {r['seconds']:.2f} | {r['compile_s']:.1f} | "
+    return head + "".join(f"| {r[by]:,} | {r['failed']} | | | |\n" if r.get("failed") else
+                          f"| {r[by]:,} | {r['env_steps_per_s']:,.0f} | {r['seconds']:.2f} | {r['compile_s']:.1f} | "
                           f"{r['peak_rss_gib']:.2f} |\n" for r in rows)
 
 
 def markdown(result: Dict) -> str:
     m = result["machine"]
     parts = [f"# Scaling (paper preset, t_max {T_MAX})\n\nMachine: {m['cpu']}, {m['cores']} cores, {m['device']}, "
-             f"JAX {m['jax']}; load average at the start {m['loadavg'][0]:.2f}; {m['date']}. Each row is a fresh "
+             f"JAX {m['jax']}; load average at the start {m['loadavg'][0]:.2f}; finished {m['date']}. Each row is a fresh "
              "process; peak RSS is that process's.\n"]
     for kind, label in (("env", "Environment (random policy, 100-step rollout, best of 3)"),
                         ("train", f"Training (rollout + update, {result['train_updates']} update(s), one timed call)")):
@@ -173,6 +177,9 @@ def main(argv=None) -> Dict:
     p.add_argument("--train-updates", type=int, default=1)
     p.add_argument("--no-train", action="store_true")
     p.add_argument("--paper-run", action="store_true", help="also train the paper preset in full (~10 min)")
+    p.add_argument("--no-env", action="store_true", help="skip the environment rows")
+    p.add_argument("--merge", action="store_true",
+                   help="keep the rows of kinds not measured now (and the paper run) from an existing OUT.json")
     p.add_argument("--out", default="benchmarks/scaling")
     p.add_argument("--one", nargs=4, metavar=("KIND", "N_ENVS", "N_STATIONS", "UPDATES"), help=argparse.SUPPRESS)
     a = p.parse_args(argv)
@@ -186,20 +193,25 @@ def main(argv=None) -> Dict:
     paper = paper_run() if a.paper_run else None  # first: its RSS is then the only child's
     jobs = [("envs", n, 3) for n in a.envs] + [("stations", a.stations_envs, L) for L in a.stations]
     rows = []
-    kinds = ["env"] + ([] if a.no_train else ["train"])
+    kinds = ([] if a.no_env else ["env"]) + ([] if a.no_train else ["train"])
     for kind in kinds:
         for group, n, L in jobs:
             r = _child(kind, n, L, a.train_updates)
             r["group"] = group
             rows.append(r)
-            print(f"{kind:5s} n_envs={n:6d} n_stations={L:2d}  {r['env_steps_per_s']:10,.0f} env-steps/s  "
-                  f"({r['seconds']:.2f} s, compile {r['compile_s']:.1f} s, peak RSS {r['peak_rss_gib']:.2f} GiB)",
-                  flush=True)
+            print(f"{kind:5s} n_envs={n:6d} n_stations={L:2d}  " + (r["failed"] if r.get("failed") else
+                  f"{r['env_steps_per_s']:10,.0f} env-steps/s  ({r['seconds']:.2f} s, compile {r['compile_s']:.1f} s, "
+                  f"peak RSS {r['peak_rss_gib']:.2f} GiB)"), flush=True)
     result = dict(machine=dict(machine(), loadavg=load_start, loadavg_end=list(os.getloadavg())), paper_run=paper,
                   t_max=T_MAX, train_updates=a.train_updates, stations_envs=a.stations_envs,
                   rows=rows)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    if a.merge and out.with_suffix(".json").exists():
+        old = json.loads(out.with_suffix(".json").read_text())
+        result["rows"] = [r for r in old["rows"] if r["kind"] not in kinds] + rows
+        result["paper_run"] = paper or old.get("paper_run")
+        result["machine_earlier_rows"] = old["machine"]
     out.with_suffix(".json").write_text(json.dumps(result, indent=2))
     out.with_suffix(".md").write_text(markdown(result))
     return result
