@@ -38,6 +38,8 @@ import time
 from pathlib import Path
 from typing import Dict, List
 
+from dpdjax.cliutil import OneLineParser, ranged
+
 T_MAX = 100
 
 
@@ -170,11 +172,11 @@ def markdown(result: Dict) -> str:
 
 
 def main(argv=None) -> Dict:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--envs", type=int, nargs="+", default=[256, 1024, 4096, 16384])
-    p.add_argument("--stations", type=int, nargs="+", default=[3, 5, 8, 16])
-    p.add_argument("--stations-envs", type=int, default=1024)
-    p.add_argument("--train-updates", type=int, default=1)
+    p = OneLineParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--envs", type=ranged(int, 1), nargs="+", default=[256, 1024, 4096, 16384])
+    p.add_argument("--stations", type=ranged(int, 2), nargs="+", default=[3, 5, 8, 16])
+    p.add_argument("--stations-envs", type=ranged(int, 1), default=1024)
+    p.add_argument("--train-updates", type=ranged(int, 1), default=1)
     p.add_argument("--no-train", action="store_true")
     p.add_argument("--paper-run", action="store_true", help="also train the paper preset in full (~10 min)")
     p.add_argument("--no-env", action="store_true", help="skip the environment rows")
@@ -186,9 +188,6 @@ def main(argv=None) -> Dict:
     if a.one:
         _one(a.one[0], *map(int, a.one[1:]))
         return {}
-    for name in ("envs", "stations"):
-        if any(v < 1 for v in getattr(a, name)):
-            p.error(f"--{name}: every value must be >= 1")
     load_start = list(os.getloadavg())
     paper = paper_run() if a.paper_run else None  # first: its RSS is then the only child's
     jobs = [("envs", n, 3) for n in a.envs] + [("stations", a.stations_envs, L) for L in a.stations]

@@ -1,16 +1,20 @@
 """Shared fixtures: float64 where a test checks physics to reference precision.
 
-Compiled programs go to a persistent cache (``.jax_cache/`` at the repository root, or
-``$JAX_COMPILATION_CACHE_DIR``), shared by the test workers and the subprocesses they start
-(training CLI runs, notebooks): most of the suite's time is XLA compilation of the same few
-trainer programs.
+No persistent compilation cache by default: writing a compiled program to JAX's persistent
+cache (``executable.serialize()`` in ``jax._src.compilation_cache.put_executable_and_time``)
+crashed a test worker with a segmentation fault on fresh clones of this suite (seen twice; the
+faulthandler dump ends in that call), a native fault in XLA's CPU runtime. ``DPDJAX_TEST_CACHE=1``
+turns the cache back on (``.jax_cache/`` at the repository root, or ``$JAX_COMPILATION_CACHE_DIR``),
+shared by the test workers and the subprocesses they start (training CLI runs, notebooks): a
+warm cache makes a second run of the suite much faster.
 """
 
 import os
 
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
-                      os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".jax_cache"))
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+if os.environ.get("DPDJAX_TEST_CACHE") == "1":
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+                          os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".jax_cache"))
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 # Tests compile many small programs once each: LLVM's optimisation passes cost more than they save
 # here (inherited by the subprocesses the tests start). The last bits of results can differ
 # from the default level, so every test compares runs made under these same flags.
