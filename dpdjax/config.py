@@ -95,6 +95,11 @@ class TrainConfig:
         initial policy takes the rule's move with probability e^b / (e^b + n_moves) and the
         initial greedy policy is the sense-and-search rule; learning moves the bias like any
         other parameter.
+      rule_imitation: weight c of a cross-entropy toward the rule action added to the actor's
+        loss (``env.rule_action``; 0: none): c * mean over steps, episodes and stations of
+        -log pi(rule | o). It is the KL divergence from the deterministic rule policy to pi,
+        a regulariser that keeps the policy on the rule wherever the advantages do not pay
+        for leaving it (docs/design.md section 6).
     """
 
     env: EnvConfig = EnvConfig()
@@ -118,6 +123,7 @@ class TrainConfig:
     dueling: bool = True
     decoder_input: str = "observation"
     rule_prior: float = 0.0
+    rule_imitation: float = 0.0
 
     def __post_init__(self):
         def bad(field, msg):
@@ -154,6 +160,11 @@ class TrainConfig:
             bad("rule_prior", f"must be a number in [0, 20], got {self.rule_prior!r}")
         if self.rule_prior and not self.env.rule_action:
             bad("rule_prior", "needs env.rule_action=True")
+        if not (isinstance(self.rule_imitation, (int, float)) and not isinstance(self.rule_imitation, bool)
+                and 0.0 <= self.rule_imitation <= 100.0):
+            bad("rule_imitation", f"must be a number in [0, 100], got {self.rule_imitation!r}")
+        if self.rule_imitation and not self.env.rule_action:
+            bad("rule_imitation", "needs env.rule_action=True")
         if self.random_worlds and self.env.n_emitters > 1:
             bad("random_worlds", f"draws maps with one emitter, got env.n_emitters = {self.env.n_emitters}")
 
@@ -255,6 +266,11 @@ PRESETS["general_guided_strong"] = Preset(
     "general_guided_strong", dataclasses.replace(PRESETS["general_guided"].config, rule_prior=8.0),
     dataclasses.replace(_PAPER_HPARAMS, ent_coef=0.003),
     description="general_guided started on the rule (rule_prior 8) with a tenth of the entropy bonus")
+# Held near the rule: started on it (logit 5) and pulled back to it by a cross-entropy toward
+# the rule action (weight 0.5), so the policy leaves the rule only where the advantages pay.
+PRESETS["general_guided_imitate"] = Preset(
+    "general_guided_imitate", dataclasses.replace(PRESETS["general_guided_prior"].config, rule_imitation=0.5),
+    _PAPER_HPARAMS, description="general_guided_prior with a cross-entropy toward the rule action (weight 0.5)")
 PRESETS["general_quick"] = Preset(
     "general_quick", dataclasses.replace(PRESETS["quick"].config, env=dataclasses.replace(
         PRESETS["quick"].config.env, share_estimate=True, measured_rise=True).fast(), random_worlds=True, random_emitter=True,

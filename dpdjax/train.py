@@ -341,8 +341,13 @@ def loss_fn(params, parts: Components, traj: Trajectory, targets: Targets, hp: H
     if not cfg.comm:
         l_ib = jnp.zeros(())
     total = l_pi + hp.vf_coef * (l_td + hp.ib_lambda * l_ib)
-    return total, dict(td_loss=l_td, pg_loss=l_pi, entropy=entropy, approx_kl=approx_kl, ib_loss=l_ib,
-                       ib_kl=kl, ib_neg_log_q=neg_log_q, kl_dims=jnp.mean(kl_dims, (0, 1)))
+    parts_out = dict(td_loss=l_td, pg_loss=l_pi, entropy=entropy, approx_kl=approx_kl, ib_loss=l_ib,
+                     ib_kl=kl, ib_neg_log_q=neg_log_q, kl_dims=jnp.mean(kl_dims, (0, 1)))
+    if cfg.rule_imitation:  # static: the programs without it are unchanged
+        rule_ce = -jnp.mean(jax.nn.log_softmax(logits)[..., parts.env.rule_index])
+        total = total + cfg.rule_imitation * rule_ce
+        parts_out["rule_ce"] = rule_ce
+    return total, parts_out
 
 
 def gradient_step(parts: Components, params, opt_state, traj: Trajectory, targets: Targets, hp: HParams,

@@ -359,6 +359,33 @@ def test_rule_action_mixes_with_moves_and_names_its_field():
         EnvConfig(n_stations=4, n_emitters=2, rule_action=True)
 
 
+def test_rule_imitation_pulls_the_policy_onto_the_rule():
+    """TrainConfig.rule_imitation: a cross-entropy toward the rule action. From the uniform
+    initial policy (which takes the rule action with probability 1/34), a heavy weight puts
+    the greedy policy on the rule at every decision within 4 updates; the term is reported
+    (rule_ce, from log 34 down) and the field is checked and needs the rule action."""
+    from dpdjax.config import HParams
+    from dpdjax.train import GREEDY, make_train, rollout
+    test = PRESETS["test"].config
+    env = dataclasses.replace(PRESETS["general"].config.env, t_max=8, rule_action=True)
+    config = dataclasses.replace(test, env=env, random_worlds=True, random_emitter=True, n_updates=4,
+                                 chunk_updates=4, rule_imitation=20.0)
+    runner, metrics = jax.jit(make_train(config))(jax.random.PRNGKey(0), HParams(lr=0.03))
+    ce = np.asarray(metrics["rule_ce"])
+    assert ce[0] > 3.0 and ce[-1] < 0.05 and np.all(np.diff(ce) < 0), ce  # log 34 = 3.53 at the start
+    parts = make_components(config)
+    maps = EnvParams(world=heldout_worlds(8, **config.map_kwargs))
+    traj = jax.jit(lambda p, w, k: rollout(parts, p, k, n_envs=8, mode=GREEDY, env_params=w))(
+        runner.params, maps, jax.random.PRNGKey(3))
+    np.testing.assert_array_equal(np.asarray(traj.actions), parts.env.rule_index)
+    assert "rule_ce" not in jax.eval_shape(make_train(dataclasses.replace(config, rule_imitation=0.0)),
+                                           jax.random.PRNGKey(0), HParams())[1]
+    with pytest.raises(ValueError, match="rule_imitation"):
+        dataclasses.replace(test, rule_imitation=1.0)  # no rule action in that environment
+    with pytest.raises(ValueError, match="rule_imitation"):
+        dataclasses.replace(config, rule_imitation=-0.5)
+
+
 def test_rule_prior_starts_the_greedy_policy_on_the_rule():
     """TrainConfig.rule_prior: the actor's initial logit of the rule action, so the initial
     greedy policy is sense and search (the same stations at every step on the same key); the
