@@ -18,7 +18,9 @@ Variants (one change each against the default trainer, ``dpdjax.config`` presets
   reads the vice station's recurrent state (the paper's rho^v) instead of its observation.
 * ``all four literal``: the four departures that no single-variant row separates from the
   default (the ratio clip, the entropy bonus, the dueling head, the observation-only decoder)
-  replaced by the paper's choices together, to test them as a set.
+  replaced by the paper's choices together, to test them as a set; ``literal policy loss``
+  (no clip and no entropy bonus) and ``literal networks`` (plain Q and the decoder on the
+  history) split that set in two.
 
 Every variant trains the same seeds (``PRNGKey(seed)``), one compile per TrainConfig (variants
 that differ only in HParams share it), and is scored by the greedy policy on the fixed evaluation
@@ -74,6 +76,9 @@ ABLATIONS: Dict[str, Tuple[dict, dict, str]] = {
     "decoder sees history": ({"decoder_input": "history"}, {}, "q(a^v given m, rho^v): the recurrent state"),
     "all four literal": ({"dueling": False, "decoder_input": "history"}, {"clip_eps": 1e6, "ent_coef": 0.0},
                          "no clip, no entropy bonus, plain Q and the decoder on rho^v at once"),
+    "literal policy loss": ({}, {"clip_eps": 1e6, "ent_coef": 0.0}, "no clip and no entropy bonus at once"),
+    "literal networks": ({"dueling": False, "decoder_input": "history"}, {},
+                         "plain Q and the decoder on rho^v at once"),
 }
 
 
