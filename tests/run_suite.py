@@ -3,7 +3,8 @@ process died.
 
     python tests/run_suite.py [PYTEST ARGS ...]     (default: tests)
 
-Runs ``pytest -q -n 2 --dist loadfile`` and reads its JUnit report. A test whose xdist worker
+Runs ``pytest -q -n 2 --dist loadfile --durations=30`` (the 30 slowest tests are listed at the end)
+and reads its JUnit report. A test whose xdist worker
 died under it (a native crash of the process, reported as ``worker 'gwN' crashed while
 running ...``) says nothing about the code it tests, so such tests, and only those, are run once
 more, in one fresh single process. The exit status is pytest's own unless every failure
@@ -60,7 +61,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     targets = list(sys.argv[1:] if argv is None else argv) or ["tests"]
     with tempfile.TemporaryDirectory() as tmp:
         first = os.path.join(tmp, "first.xml")
-        rc = run(["-q", "-n", "2", "--dist", "loadfile", *targets], first)
+        rc = run(["-q", "-n", "2", "--dist", "loadfile", "--durations=30", *targets], first)
         if rc == 0 or not os.path.exists(first):
             return rc
         crashed, other = failures(first)
