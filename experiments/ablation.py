@@ -3,6 +3,7 @@ literal choice, several seeds, the greedy policy's final bound with its standard
 
     python -m experiments.ablation --training smoke --out DIR [--seeds 0 1 2]
     python -m experiments.ablation --training paper --runs runs --out DIR --variants "one-step target"
+    python -m experiments.ablation ... --variants "all four literal" "literal policy loss" --against "literal policy loss"
 
 Variants (one change each against the default trainer, ``dpdjax.config`` presets):
 
@@ -27,7 +28,8 @@ that differ only in HParams share it), and is scored by the greedy policy on the
 starts of the default map (``dpdjax.evaluation.evaluate``, ``eval_episodes`` starts): per seed
 the mean final-step bound. Seeds are the unit: mean, standard error, and Welch's t-test of each
 variant against the default (:func:`experiments.stats.welch`); a difference with p >= 0.05 is
-reported as not separated. The training rollouts' final return (mean over the last 10% of
+reported as not separated; ``--against VARIANT`` also tests every variant against that one
+(``vs_against``), e.g. the literal set against one of its halves. The training rollouts' final return (mean over the last 10% of
 updates) is listed beside it.
 
 Without ``--runs`` each pair trains in memory (``make_train``). With ``--runs RUNS`` each pair is
@@ -178,19 +180,29 @@ def plot(path: Path, rows: dict, title: str) -> None:
     fig.savefig(path, dpi=120)
 
 
-def table(rows: dict, training: str, seeds: List[int], episodes: int) -> str:
+def _versus(w) -> Tuple[str, str, str]:
+    """(difference ± s.e., t, p) of a Welch result for a table cell; blanks where absent."""
+    diff = "" if w is None else f"{w['difference']:+.3f} ± {w['standard_error']:.3f}"
+    t = "" if w is None or w["t"] is None else f"{w['t']:.2f}"
+    p = "" if w is None or w["p"] is None else f"{w['p']:.3f}"
+    return diff, t, p
+
+
+def table(rows: dict, training: str, seeds: List[int], episodes: int, against: str | None = None) -> str:
+    extra = f" vs {against} (m), p |" if against else ""
     lines = [f"### Ablation ({training} preset; {len(seeds)} seeds {seeds}; greedy, {episodes} fixed starts)", "",
              "| variant | restores | final bound (m), mean ± s.e. | vs default (m) | Welch t | p | verdict | "
-             "training return, mean ± s.e. |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "training return, mean ± s.e. |" + extra,
+             "| --- | --- | --- | --- | --- | --- | --- | --- |" + (" --- |" if against else "")]
     for name, r in rows.items():
         b, g = r["final_bound_m"], r["training_return"]
-        w = r.get("vs_default")
-        diff = "" if w is None else f"{w['difference']:+.3f} ± {w['standard_error']:.3f}"
-        t = "" if w is None or w["t"] is None else f"{w['t']:.2f}"
-        p = "" if w is None or w["p"] is None else f"{w['p']:.3f}"
+        diff, t, p = _versus(r.get("vs_default"))
+        cell = ""
+        if against:
+            d2, _, p2 = _versus(r.get("vs_against"))
+            cell = f" {d2}, p = {p2} |" if d2 and p2 else f" {d2} |"
         lines.append(f"| {name} | {r['restores']} | {b['mean']:.3f} ± {b['se']:.3f} | {diff} | {t} | {p} | "
-                     f"{r.get('verdict', '')} | {g['mean']:.2f} ± {g['se']:.2f} |")
+                     f"{r.get('verdict', '')} | {g['mean']:.2f} ± {g['se']:.2f} |" + cell)
     return "\n".join(lines) + "\n"
 
 
@@ -204,6 +216,8 @@ def main(argv=None) -> dict:
     p.add_argument("--runs", default=None,
                    help="train each (variant, seed) into a checkpointed run directory under RUNS (resumable; "
                         "the default reuses RUNS/<preset>_comm_s<seed>)")
+    p.add_argument("--against", choices=list(ABLATIONS)[1:], default=None,
+                   help="also test every other variant against this one (Welch, seeds as the unit)")
     p.add_argument("--fast-compile", action="store_true",
                    help="XLA backend optimisation level 0 (tests; timings not for reporting)")
     args = p.parse_args(argv)
@@ -214,6 +228,8 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     scored, walls = {}, {}
     chosen = [n for n in ABLATIONS if n == DEFAULT or n in args.variants]
+    if args.against is not None and args.against not in chosen:
+        p.error(f"--against: {args.against!r} must be one of the --variants")
     for config, names in groups(preset.config, chosen):
         hps = [preset.hparams.replace(**ABLATIONS[n][1]) for n in names]
         if args.runs is None:
@@ -234,14 +250,19 @@ def main(argv=None) -> dict:
             row["vs_default"] = stats.welch(b, base_b)
             row["verdict"] = verdict(row["vs_default"])
         rows[name] = row
+    if args.against is not None:
+        for name in chosen:
+            if name != args.against:
+                rows[name]["vs_against"] = dict(variant=args.against,
+                                                **stats.welch(scored[name][0], scored[args.against][0]))
     result = dict(training_preset=args.training, seeds=seeds, eval_episodes=preset.config.eval_episodes,
                   train_config=config_to_dict(preset.config), hparams=hparams_to_dict(preset.hparams),
-                  rows=rows, fast_compile=args.fast_compile, runs=args.runs, jax=jax.__version__, device=str(jax.devices()[0]),
+                  rows=rows, against=args.against, fast_compile=args.fast_compile, runs=args.runs, jax=jax.__version__, device=str(jax.devices()[0]),
                   wall_s=dict(groups=walls, total=time.perf_counter() - t0),
                   definition="per seed: mean final-step bound of the greedy policy over the fixed evaluation "
                              "starts of the default map; vs_default: Welch's t-test over seeds, variant minus "
                              "default (positive: the literal choice ends with a larger bound)")
-    md = table(rows, args.training, seeds, preset.config.eval_episodes)
+    md = table(rows, args.training, seeds, preset.config.eval_episodes, args.against)
     plot(out / f"{NAME}.png", rows, f"Ablation ({args.training} preset, {len(seeds)} seeds)")
     return cli.write_results(out, NAME, result, md, result["wall_s"]["total"])
 

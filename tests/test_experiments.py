@@ -300,8 +300,8 @@ def test_ablation_runs_a_variant_and_tests_it_against_the_default(tmp_path):
     Welch's test against the default (scipy as reference), the table and the figure."""
     from experiments import ablation
     r = ablation.main(["--training", "test", "--out", str(tmp_path), "--seeds", "0", "1", "--fast-compile",
-                       "--variants", "no ratio clip"])
-    assert list(r["rows"]) == ["default", "no ratio clip"] and len(r["wall_s"]["groups"]) == 1
+                       "--variants", "no ratio clip", "no entropy bonus", "--against", "no ratio clip"])
+    assert list(r["rows"]) == ["default", "no ratio clip", "no entropy bonus"] and len(r["wall_s"]["groups"]) == 1
     base = np.asarray(r["rows"]["default"]["final_bound_m"]["per_seed"])
     assert base.shape == (2,) and base[0] != base[1] and np.all(base > 0)  # two seeds, two runs
     row = r["rows"]["no ratio clip"]
@@ -312,7 +312,20 @@ def test_ablation_runs_a_variant_and_tests_it_against_the_default(tmp_path):
     if w["t"] is not None:
         np.testing.assert_allclose([w["t"], w["p"]], [ref.statistic, ref.pvalue], rtol=1e-8)
     assert row["verdict"] == ablation.verdict(w)
+    # --against: every other variant (the default included) tested against "no ratio clip" too
+    assert "vs_against" not in row
+    for name in ("default", "no entropy bonus"):
+        other = np.asarray(r["rows"][name]["final_bound_m"]["per_seed"])
+        w2, ref2 = r["rows"][name]["vs_against"], scipy_stats.ttest_ind(other, b, equal_var=False)
+        assert w2["variant"] == "no ratio clip"
+        np.testing.assert_allclose(w2["difference"], other.mean() - b.mean(), rtol=1e-12)
+        if w2["t"] is not None:
+            np.testing.assert_allclose([w2["t"], w2["p"]], [ref2.statistic, ref2.pvalue], rtol=1e-8)
     assert "| no ratio clip |" in (tmp_path / "ablation.md").read_text()
+    assert " vs no ratio clip (m), p |" in (tmp_path / "ablation.md").read_text()
+    with pytest.raises(SystemExit):
+        ablation.main(["--training", "test", "--out", str(tmp_path), "--variants", "no ratio clip",
+                       "--against", "no entropy bonus"])  # --against must be one of the variants
     assert (tmp_path / "ablation.png").stat().st_size > 10_000
 
 
