@@ -3,7 +3,8 @@ literal choice, several seeds, the greedy policy's final bound with its standard
 
     python -m experiments.ablation --training smoke --out DIR [--seeds 0 1 2]
     python -m experiments.ablation --training paper --runs runs --out DIR --variants "one-step target"
-    python -m experiments.ablation ... --variants "all four literal" "literal policy loss" --against "literal policy loss"
+    python -m experiments.ablation ... --variants "all four literal" "literal policy loss" "literal networks" \
+        --against "literal policy loss" "literal networks"
 
 Variants (one change each against the default trainer, ``dpdjax.config`` presets):
 
@@ -28,9 +29,9 @@ that differ only in HParams share it), and is scored by the greedy policy on the
 starts of the default map (``dpdjax.evaluation.evaluate``, ``eval_episodes`` starts): per seed
 the mean final-step bound. Seeds are the unit: mean, standard error, and Welch's t-test of each
 variant against the default (:func:`experiments.stats.welch`); a difference with p >= 0.05 is
-reported as not separated; ``--against VARIANT`` also tests every variant against that one
-(``vs_against``), e.g. the literal set against one of its halves. The training rollouts' final return (mean over the last 10% of
-updates) is listed beside it.
+reported as not separated; ``--against VARIANT ...`` also tests every variant against each of
+those (``vs_against[VARIANT]``), e.g. the literal set against its halves. The training rollouts'
+final return (mean over the last 10% of updates) is listed beside it.
 
 Without ``--runs`` each pair trains in memory (``make_train``). With ``--runs RUNS`` each pair is
 a checkpointed run directory (:func:`experiments.runs.train_run_dir`: resumed after a kill, reused
@@ -188,19 +189,19 @@ def _versus(w) -> Tuple[str, str, str]:
     return diff, t, p
 
 
-def table(rows: dict, training: str, seeds: List[int], episodes: int, against: str | None = None) -> str:
-    extra = f" vs {against} (m), p |" if against else ""
+def table(rows: dict, training: str, seeds: List[int], episodes: int, against: List[str] = ()) -> str:
+    extra = "".join(f" vs {a} (m), p |" for a in against)
     lines = [f"### Ablation ({training} preset; {len(seeds)} seeds {seeds}; greedy, {episodes} fixed starts)", "",
              "| variant | restores | final bound (m), mean ± s.e. | vs default (m) | Welch t | p | verdict | "
              "training return, mean ± s.e. |" + extra,
-             "| --- | --- | --- | --- | --- | --- | --- | --- |" + (" --- |" if against else "")]
+             "| --- | --- | --- | --- | --- | --- | --- | --- |" + " --- |" * len(against)]
     for name, r in rows.items():
         b, g = r["final_bound_m"], r["training_return"]
         diff, t, p = _versus(r.get("vs_default"))
         cell = ""
-        if against:
-            d2, _, p2 = _versus(r.get("vs_against"))
-            cell = f" {d2}, p = {p2} |" if d2 and p2 else f" {d2} |"
+        for a in against:
+            d2, _, p2 = _versus(r.get("vs_against", {}).get(a))
+            cell += f" {d2}, p = {p2} |" if d2 and p2 else f" {d2} |"
         lines.append(f"| {name} | {r['restores']} | {b['mean']:.3f} ± {b['se']:.3f} | {diff} | {t} | {p} | "
                      f"{r.get('verdict', '')} | {g['mean']:.2f} ± {g['se']:.2f} |" + cell)
     return "\n".join(lines) + "\n"
@@ -216,8 +217,8 @@ def main(argv=None) -> dict:
     p.add_argument("--runs", default=None,
                    help="train each (variant, seed) into a checkpointed run directory under RUNS (resumable; "
                         "the default reuses RUNS/<preset>_comm_s<seed>)")
-    p.add_argument("--against", choices=list(ABLATIONS)[1:], default=None,
-                   help="also test every other variant against this one (Welch, seeds as the unit)")
+    p.add_argument("--against", nargs="+", choices=list(ABLATIONS)[1:], default=[],
+                   help="also test every other variant against each of these (Welch, seeds as the unit)")
     p.add_argument("--fast-compile", action="store_true",
                    help="XLA backend optimisation level 0 (tests; timings not for reporting)")
     args = p.parse_args(argv)
@@ -228,8 +229,9 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     scored, walls = {}, {}
     chosen = [n for n in ABLATIONS if n == DEFAULT or n in args.variants]
-    if args.against is not None and args.against not in chosen:
-        p.error(f"--against: {args.against!r} must be one of the --variants")
+    for a in args.against:
+        if a not in chosen:
+            p.error(f"--against: {a!r} must be one of the --variants")
     for config, names in groups(preset.config, chosen):
         hps = [preset.hparams.replace(**ABLATIONS[n][1]) for n in names]
         if args.runs is None:
@@ -250,11 +252,10 @@ def main(argv=None) -> dict:
             row["vs_default"] = stats.welch(b, base_b)
             row["verdict"] = verdict(row["vs_default"])
         rows[name] = row
-    if args.against is not None:
+    for a in args.against:
         for name in chosen:
-            if name != args.against:
-                rows[name]["vs_against"] = dict(variant=args.against,
-                                                **stats.welch(scored[name][0], scored[args.against][0]))
+            if name != a:
+                rows[name].setdefault("vs_against", {})[a] = stats.welch(scored[name][0], scored[a][0])
     result = dict(training_preset=args.training, seeds=seeds, eval_episodes=preset.config.eval_episodes,
                   train_config=config_to_dict(preset.config), hparams=hparams_to_dict(preset.hparams),
                   rows=rows, against=args.against, fast_compile=args.fast_compile, runs=args.runs, jax=jax.__version__, device=str(jax.devices()[0]),

@@ -316,8 +316,7 @@ def test_ablation_runs_a_variant_and_tests_it_against_the_default(tmp_path):
     assert "vs_against" not in row
     for name in ("default", "no entropy bonus"):
         other = np.asarray(r["rows"][name]["final_bound_m"]["per_seed"])
-        w2, ref2 = r["rows"][name]["vs_against"], scipy_stats.ttest_ind(other, b, equal_var=False)
-        assert w2["variant"] == "no ratio clip"
+        w2, ref2 = r["rows"][name]["vs_against"]["no ratio clip"], scipy_stats.ttest_ind(other, b, equal_var=False)
         np.testing.assert_allclose(w2["difference"], other.mean() - b.mean(), rtol=1e-12)
         if w2["t"] is not None:
             np.testing.assert_allclose([w2["t"], w2["p"]], [ref2.statistic, ref2.pvalue], rtol=1e-8)
