@@ -271,6 +271,11 @@ PRESETS["general_guided_strong"] = Preset(
 PRESETS["general_guided_imitate"] = Preset(
     "general_guided_imitate", dataclasses.replace(PRESETS["general_guided_prior"].config, rule_imitation=0.5),
     _PAPER_HPARAMS, description="general_guided_prior with a cross-entropy toward the rule action (weight 0.5)")
+# A tenth of that weight: the cross-entropy (0.05) near the entropy bonus (0.03), so departures
+# stay possible (at 0.5 the policy is the rule, deterministic, within 50 updates).
+PRESETS["general_guided_imitate_weak"] = Preset(
+    "general_guided_imitate_weak", dataclasses.replace(PRESETS["general_guided_prior"].config, rule_imitation=0.05),
+    _PAPER_HPARAMS, description="general_guided_prior with a cross-entropy toward the rule action (weight 0.05)")
 PRESETS["general_quick"] = Preset(
     "general_quick", dataclasses.replace(PRESETS["quick"].config, env=dataclasses.replace(
         PRESETS["quick"].config.env, share_estimate=True, measured_rise=True).fast(), random_worlds=True, random_emitter=True,
