@@ -56,6 +56,7 @@ from dpdjax.crlb import EMITTER_REWARDS, combine_bounds, error_bound, error_boun
 from dpdjax.estimator import (DERIVATIVES, bearing_cosine, estimate_from_statistic, estimate_multi_from_statistic,
                               refine, refine_each)
 from dpdjax.fastmath import check_trig
+from dpdjax.fusion import materialized
 from dpdjax.physics import MultiScenario, Scenario, World, effective_energy, sample_statistic, sample_statistic_multi
 from dpdjax.rule import SearchState, decide, init_search
 
@@ -66,7 +67,8 @@ N_SHARED_FEATURES = 2  # per emitter: (estimate - station) / h with ``share_esti
 N_RULE_FEATURES = 2  # with ``rule_action``: the rule's proposed move / the longest move
 # The environment's fast path: polynomial phase factors and the closed-form Newton step
 # (benchmarks/breakdown.py times each against the reference; tests/test_fast_kernels.py compares).
-FAST_KERNELS = dict(trig="polynomial", tracker_derivatives="closed_form", materialize=True)
+FAST_KERNELS = dict(trig="polynomial", tracker_derivatives="horner", materialize=True, reset_search="horner")
+RESET_SEARCHES = ("fft", "horner")  # how the reset's grid search evaluates eq. 14 (dpdjax.estimator.COST_METHODS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,10 +89,19 @@ class EnvConfig:
         (``jnp.exp``, the reference) or "polynomial" (:func:`dpdjax.fastmath.cis`, float32,
         ~1e-7 absolute, cheaper on CPU).
       tracker_derivatives: the tracker's Newton gradient and Hessian: "autodiff" (the
-        reference) or "closed_form" (:func:`dpdjax.estimator.neg_log_cost_derivatives`).
+        reference), "closed_form" (:func:`dpdjax.estimator.neg_log_cost_derivatives`) or
+        "horner" (the same closed form with its sums over bins by Horner's rule;
+        :func:`dpdjax.estimator.refine`).
       reset_refine: Newton steps after the reset's grid search.
+      reset_search: how the "dpd" system's reset grid search (one emitter or several; the
+        other systems have searches of their own) evaluates eq. 14 at every grid point:
+        "fft" (the FFT delay table with linear interpolation, ~0.5% accurate; the reference)
+        or "horner" (the exact sum over bins by Horner's rule, one vectorised loop; see
+        :func:`dpdjax.estimator.cost_from_statistic`).
       materialize: compute the sampled statistic once, as the output of a loop
-        (:func:`materialized`), so that XLA cannot recompute it inside each consumer.
+        (:func:`dpdjax.fusion.materialized`), so that XLA cannot recompute it inside each
+        consumer, and store its mean and normal draws before they are combined
+        (``sample_statistic(..., materialize=True)``); the same numbers either way.
       system: the location system, one of :data:`dpdjax.systems.SYSTEMS`: "dpd" (default, the
         paper's), "dpd_unknown_t0" or "aoa" (module docstring). ``trig`` and
         ``tracker_derivatives`` select kernels of the dpd statistic and tracker; the other
@@ -142,6 +153,7 @@ class EnvConfig:
     n_emitters: int = 1
     emitter_reward: str = "mean"
     rule_action: bool = False
+    reset_search: str = "fft"
 
     def __post_init__(self):
         def bad(field, msg):
@@ -167,6 +179,8 @@ class EnvConfig:
         check_trig(self.trig)
         if self.tracker_derivatives not in DERIVATIVES:
             bad("tracker_derivatives", f"must be one of {DERIVATIVES}, got {self.tracker_derivatives!r}")
+        if self.reset_search not in RESET_SEARCHES:
+            bad("reset_search", f"must be one of {RESET_SEARCHES}, got {self.reset_search!r}")
         if not (isinstance(self.reset_refine, int) and self.reset_refine >= 0):
             bad("reset_refine", f"must be an integer >= 0, got {self.reset_refine!r}")
         systems.check_system(self.system)
@@ -259,19 +273,6 @@ class Observation:
 
     agents: Array
     central: Array
-
-
-def materialized(fn):
-    """``fn()``'s outputs, computed once and stored: the first trip of a two-trip loop (the
-    second passes the carry through).
-
-    XLA's CPU fusion would otherwise recompute an expensive producer (here the Threefry hash
-    and erfinv of the normal draws) inside each of its consumers (the features, the bearing
-    and the tracker), about three times the sampling cost (seen in a profile of ``env.step``);
-    a loop's outputs cannot be fused into their consumers, while ``optimization_barrier`` did
-    not survive to XLA's fusion passes on CPU here."""
-    zeros = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(fn))
-    return jax.lax.fori_loop(0, 2, lambda i, carry: jax.lax.cond(i == 0, fn, lambda: carry), zeros)
 
 
 def action_displacements(config: EnvConfig) -> Array:
@@ -468,12 +469,12 @@ class LocationEnv:
         elif system == "dpd_unknown_t0":
             def draw():
                 k_u, k_t0 = jax.random.split(key)
-                u, noise_hat = sample_statistic(k_u, truth, trig)
+                u, noise_hat = sample_statistic(k_u, truth, trig, self.config.materialize)
                 period = 1.0 / (world.freqs[1] - world.freqs[0])
                 t0 = jax.random.uniform(k_t0, (), period.dtype, 0.0, period)
                 return systems.apply_transmit_time(u, world.freqs, t0), noise_hat
         else:
-            draw = lambda: sample_statistic(key, truth, trig)
+            draw = lambda: sample_statistic(key, truth, trig, self.config.materialize)
         data, noise_hat = materialized(draw) if self.config.materialize else draw()
         return data, self.known(world, truth.stations, noise_hat)
 
@@ -484,7 +485,8 @@ class LocationEnv:
         bounds = ((-h, h), (-h, h))
         if self._multi:  # every emitter from its own u_h, then all jointly: [H, 2]
             return estimate_multi_from_statistic(data, known, bounds=bounds, resolution=c.reset_resolution,
-                                                 n_refine=c.reset_refine, n_joint=c.reset_refine)
+                                                 n_refine=c.reset_refine, n_joint=c.reset_refine,
+                                                 method=c.reset_search)
         if c.system == "dpd_unknown_t0":
             return systems.estimate_unknown_t0(data, known, bounds=bounds, resolution=c.reset_resolution,
                                                n_refine=c.reset_refine)[0]
@@ -492,7 +494,8 @@ class LocationEnv:
             return systems.estimate_aoa_from_covariance(data, known, bounds=bounds, resolution=c.reset_resolution,
                                                         n_refine=c.reset_refine)
         return estimate_from_statistic(data, known, bounds=bounds, resolution=c.reset_resolution,
-                                       n_refine=c.reset_refine, trig=c.trig, derivatives=c.tracker_derivatives)
+                                       n_refine=c.reset_refine, method=c.reset_search, trig=c.trig,
+                                       derivatives=c.tracker_derivatives)
 
     def track(self, u: Array, known: Scenario, estimate: Array, world: World) -> Array:
         """The central station's warm-started tracker: ``n_track`` Newton steps from the last

@@ -29,13 +29,14 @@ import jax.numpy as jnp
 from dpdjax.physics import SPEED_OF_LIGHT, Scenario, element_offsets, synthesize, wavenumber
 from dpdjax.physics import MultiScenario, effective_energy, synthesize_multi, waveform_gram
 from dpdjax.fastmath import check_trig, phase_factor
+from dpdjax.fusion import materialized
 
 Array = jax.Array
 Bounds = Tuple[Tuple[float, float], Tuple[float, float]]
 
 DEFAULT_RESOLUTION = 100.0  # m; a quarter of the default range mainlobe c / (J df) = 468 m
 DEFAULT_N_REFINE = 10
-DERIVATIVES = ("autodiff", "closed_form")  # how refine computes the Newton step's gradient and Hessian
+DERIVATIVES = ("autodiff", "closed_form", "horner")  # how refine computes the Newton step's gradient and Hessian
 
 
 def dpd_statistic(z: Array, scenario: Scenario) -> Array:
@@ -87,13 +88,17 @@ def cost_from_statistic(u: Array, scenario: Scenario, points: Array, method: str
 
     method "direct": the exact sum over bins, O(G L J M). "fft": the FFT delay table with
     linear interpolation, O(G L M + L M N log N), ~0.5% accurate; needs uniform bins.
+    "horner": the exact sum over bins as a polynomial in exp(i 2 pi df tau) (:func:`_cost_weighted_horner`),
+    O(G L J M) multiply-adds and O(G L M) phase factors; needs uniform bins.
     ``trig``: how phase factors are computed (:func:`dpdjax.fastmath.phase_factor`).
     """
     y = _weighted_statistic(u, scenario)
     if method == "fft":
         return _cost_weighted_fft(y, scenario, points, trig=trig)
+    if method == "horner":
+        return _cost_weighted_horner(y, scenario, points, trig=trig)
     if method != "direct":
-        raise ValueError(f"method: must be 'direct' or 'fft', got {method!r}")
+        raise ValueError(f"method: must be one of {COST_METHODS}, got {method!r}")
     return _cost_weighted(y, scenario, points, trig)
 
 
@@ -160,6 +165,53 @@ def _cost_weighted_fft(y: Array, scenario: Scenario, points: Array, oversample: 
     return jnp.sum(jnp.real(beam) ** 2 + jnp.imag(beam) ** 2, axis=-1)
 
 
+def _cost_weighted_horner(y: Array, scenario: Scenario, points: Array, trig: str = "xla") -> Array:
+    """Eq. 14 at points [G, 2] by Horner's rule over the bins: exact (to float rounding), no table.
+
+    With uniform bins f_j = f_0 + j df the beam of station l and element m is, up to the common
+    phase exp(i 2 pi f_0 tau_l) that cancels in |.|^2,
+
+        h_lm(tau) = sum_j y_ljm z^j,   z = exp(i 2 pi df tau),
+
+    a polynomial in z evaluated by Horner's rule from one phase factor per (point, station),
+    then b_l = sum_m conj(a_lm) h_lm and C = sum_l |b_l|^2. Written on real and imaginary
+    parts with the stations, elements and bins unrolled, so that XLA's CPU backend compiles the
+    whole evaluation into one vectorised loop over the points, holding [G]-sized temporaries
+    only (the [G, L, M] form with reductions over the short axes, and the table's gathers,
+    write every intermediate to memory: ~5x slower in ``benchmarks/breakdown.py``). Agrees with
+    ``method="direct"`` to ~1e-6 relative in float32. ``trig`` as in :func:`cost_from_statistic`.
+    """
+    L, J, M = y.shape
+    df = scenario.freqs[1] - scenario.freqs[0] if J > 1 else jnp.zeros((), points.dtype)
+    px, py = points[:, 0], points[:, 1]
+    ax, ay = jnp.cos(scenario.array_angles), jnp.sin(scenario.array_angles)
+    d = element_offsets(scenario.n_elements, scenario.carrier_hz)
+    kappa = wavenumber(scenario.carrier_hz)
+    yr, yi = jnp.real(y), jnp.imag(y)
+    total = jnp.zeros(points.shape[:1], yr.dtype)
+    for l in range(L):
+        dx, dy = px - scenario.stations[l, 0], py - scenario.stations[l, 1]
+        sq = dx * dx + dy * dy
+        pos = sq > 0
+        r = jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+        cos_theta = jnp.where(pos, (dx * ax[l] + dy * ay[l]) / jnp.where(pos, r, 1.0), 0.0)
+        z = phase_factor((2 * math.pi / SPEED_OF_LIGHT) * df * r, trig)
+        zr, zi = jnp.real(z), jnp.imag(z)
+        br = bi = jnp.zeros_like(r)
+        for m in range(M):
+            hr, hi = yr[l, J - 1, m], yi[l, J - 1, m]
+            for j in range(J - 2, -1, -1):
+                hr, hi = hr * zr - hi * zi + yr[l, j, m], hr * zi + hi * zr + yi[l, j, m]
+            a = phase_factor(-kappa * float(d[m]) * cos_theta, trig)  # conj(a_lm(p))
+            ar, ai = jnp.real(a), jnp.imag(a)
+            br, bi = br + (ar * hr - ai * hi), bi + (ar * hi + ai * hr)
+        total = total + (br * br + bi * bi)
+    return total
+
+
+COST_METHODS = ("direct", "fft", "horner")  # how eq. 14 is evaluated at many points
+
+
 def dpd_cost(z: Array, scenario: Scenario, points: Array) -> Array:
     """The corrected eq. 14 DPD cost at ``points``.
 
@@ -200,19 +252,23 @@ def refine(u: Array, scenario: Scenario, p0: Array, *, radius: float = DEFAULT_R
     by the environment to track the emitter step by step.
 
     ``derivatives`` (static): "autodiff" (``jax.grad`` and ``jax.hessian`` of -log C; the
-    reference) or "closed_form" (:func:`neg_log_cost_derivatives`: the same gradient and
-    Hessian from six weighted sums per station, equal to rounding). ``trig`` (static): how
+    reference), "closed_form" (:func:`neg_log_cost_derivatives`: the same gradient and
+    Hessian from six weighted sums per station, equal to rounding; the value -log C at the
+    current point comes from the same sums, so a step costs one cost evaluation fewer) or
+    "horner" (the same closed form with the sums, and the cost of each trial step, by
+    Horner's rule over the bins: uniform bins only; :func:`_cost_weighted_horner`). ``trig`` (static): how
     the phase factors are computed, as in :func:`dpdjax.physics.station_response`.
     """
     return _refine_weighted(_weighted_statistic(u, scenario), scenario, p0, radius=radius, n_iter=n_iter,
                             bounds=bounds, derivatives=derivatives, trig=trig)
 
 
-def neg_log_cost_derivatives(u: Array, scenario: Scenario, p: Array, trig: str = "xla"
+def neg_log_cost_derivatives(u: Array, scenario: Scenario, p: Array, trig: str = "xla", sums: str = "direct"
                              ) -> Tuple[Array, Array, Array]:
     """-log C(p) of eq. 14 at one point p [2] m, its gradient [2] (1/m) and Hessian [2, 2] (1/m^2),
-    in closed form (docs/design.md section 3, "Newton step in closed form")."""
-    return _neg_log_derivatives_weighted(_weighted_statistic(u, scenario), scenario, p, trig)
+    in closed form (docs/design.md section 3, "Newton step in closed form"); ``sums`` (static):
+    "direct" or "horner" (uniform bins), as in :func:`_neg_log_derivatives_from`."""
+    return _neg_log_derivatives_from(_weighted_statistic(u, scenario), scenario, p, trig, sums)
 
 
 def _neg_log_derivatives_weighted(y: Array, scenario, p: Array, trig: str = "xla") -> Tuple[Array, Array, Array]:
@@ -232,6 +288,30 @@ def _neg_log_derivatives_weighted(y: Array, scenario, p: Array, trig: str = "xla
     and -log C has gradient -grad C / C and Hessian -hess C / C + grad C grad C' / C^2.
     A point on a station (r = 0) is treated as 1 m from it along +x.
     """
+    return _neg_log_derivatives_from(y, scenario, p, trig, sums="direct")
+
+
+def _horner_sums(t: Array, z: Array, weights) -> Tuple[Array, ...]:
+    """sum_j w_j t_j z^j for each weight vector w in ``weights`` ([J] arrays), by Horner's rule
+    unrolled over the bins j: t [L, J] complex, z [L] complex -> one [L] array per weight."""
+    J = t.shape[-1]
+    out = []
+    for w in weights:
+        acc = w[J - 1] * t[:, J - 1]
+        for j in range(J - 2, -1, -1):
+            acc = acc * z + w[j] * t[:, j]
+        out.append(acc)
+    return tuple(out)
+
+
+def _neg_log_derivatives_from(y: Array, scenario, p: Array, trig: str, sums: str) -> Tuple[Array, Array, Array]:
+    """The closed form of :func:`_neg_log_derivatives_weighted`; ``sums`` (static): the six
+    weighted sums over bins as element-wise products and reductions ("direct", the former
+    form) or by Horner's rule in z_l = exp(i df_k r_l) with the bins unrolled ("horner", uniform
+    bins; no reductions over the short axes, which XLA's CPU backend runs slowly). With
+    uniform bins k_j = k_0 + j dk, every sum of station l carries the factor exp(i k_0 r_l),
+    which cancels in C and its derivatives (they pair each sum with a conjugate one), so
+    "horner" leaves it out: S_w = sum_j w_j t_j z^j with w_j = 1, k_j and k_j^2."""
     dtype = p.dtype
     diff = p[None, :] - scenario.stations  # [L, 2]
     r = jnp.sqrt(jnp.sum(diff * diff, axis=-1))
@@ -244,12 +324,23 @@ def _neg_log_derivatives_weighted(y: Array, scenario, p: Array, trig: str = "xla
                                                          dtype))  # [M] rad
     k = (2 * jnp.pi / SPEED_OF_LIGHT) * scenario.freqs.astype(dtype)  # [J] rad/m
     steer = phase_factor(-c[:, None] * q[None, :], trig)  # [L, M]
-    sy = steer[:, None, :] * y  # [L, J, M]; element-wise products and sums, not tiny batched GEMMs
-    t0, tq, tqq = jnp.sum(sy, -1), jnp.sum(sy * q, -1), jnp.sum(sy * (q * q), -1)
-    ph = phase_factor(r[:, None] * k[None, :], trig)  # [L, J]
-    pk = ph * k
-    s0, sk, skk = jnp.sum(ph * t0, -1), jnp.sum(pk * t0, -1), jnp.sum(pk * k * t0, -1)
-    sq, skq, sqq = jnp.sum(ph * tq, -1), jnp.sum(pk * tq, -1), jnp.sum(ph * tqq, -1)
+    if sums == "horner":
+        M = y.shape[-1]
+        t0 = sum(steer[:, m, None] * y[:, :, m] for m in range(M))  # [L, J], the short axis unrolled
+        tq = sum((steer[:, m] * q[m])[:, None] * y[:, :, m] for m in range(M))
+        tqq = sum((steer[:, m] * (q[m] * q[m]))[:, None] * y[:, :, m] for m in range(M))
+        z = phase_factor(r * (k[1] - k[0]), trig)  # [L]
+        ones = jnp.ones_like(k)
+        s0, sk, skk = _horner_sums(t0, z, (ones, k, k * k))
+        sq, skq = _horner_sums(tq, z, (ones, k))
+        (sqq,) = _horner_sums(tqq, z, (ones,))
+    else:
+        sy = steer[:, None, :] * y  # [L, J, M]; element-wise products and sums, not tiny batched GEMMs
+        t0, tq, tqq = jnp.sum(sy, -1), jnp.sum(sy * q, -1), jnp.sum(sy * (q * q), -1)
+        ph = phase_factor(r[:, None] * k[None, :], trig)  # [L, J]
+        pk = ph * k
+        s0, sk, skk = jnp.sum(ph * t0, -1), jnp.sum(pk * t0, -1), jnp.sum(pk * k * t0, -1)
+        sq, skq, sqq = jnp.sum(ph * tq, -1), jnp.sum(pk * tq, -1), jnp.sum(ph * tqq, -1)
     eye = jnp.eye(2, dtype=dtype)
     ee = e[:, :, None] * e[:, None, :]
     ae = a[:, :, None] * e[:, None, :]
@@ -276,17 +367,19 @@ def _refine_weighted(y: Array, scenario, p0: Array, *, radius: float, n_iter: in
     """:func:`refine` on the weighted statistic y [L,J,M] (reads only the array and bin fields)."""
     if derivatives not in DERIVATIVES:
         raise ValueError(f"derivatives: must be one of {DERIVATIVES}, got {derivatives!r}")
-    neg_log = lambda p: -jnp.log(_cost_weighted(y, scenario, p[None], trig)[0] + jnp.finfo(p.dtype).tiny)
+    cost = _cost_weighted_horner if derivatives == "horner" else _cost_weighted
+    neg_log = lambda p: -jnp.log(cost(y, scenario, p[None], trig)[0] + jnp.finfo(p.dtype).tiny)
     if derivatives == "autodiff":
         grad_fn, hess_fn = jax.grad(neg_log), jax.hessian(neg_log)
-        derivs = lambda p: (grad_fn(p), hess_fn(p))
-    else:
-        derivs = lambda p: _neg_log_derivatives_weighted(y, scenario, p, trig)[1:]
+        derivs = lambda p, fp: (fp, grad_fn(p), hess_fn(p))
+    else:  # the closed form gives -log C(p) too: the step is compared with it (equal to rounding)
+        sums = "horner" if derivatives == "horner" else "direct"
+        derivs = lambda p, fp: _neg_log_derivatives_from(y, scenario, p, trig, sums)
     radius = jnp.asarray(radius, p0.dtype)
 
     def body(_, carry):
         p, fp, rad = carry
-        g, h = derivs(p)
+        fp, g, h = derivs(p, fp)
         det = h[0, 0] * h[1, 1] - h[0, 1] * h[1, 0]
         pd = (h[0, 0] > 0) & (det > 0)
         det_safe = jnp.where(pd, det, 1.0)
@@ -305,7 +398,8 @@ def _refine_weighted(y: Array, scenario, p0: Array, *, radius: float, n_iter: in
         rad = jnp.where(accept, jnp.minimum(2 * rad, 4 * radius), rad / 4)
         return p, fp, rad
 
-    p, _, _ = jax.lax.fori_loop(0, n_iter, body, (p0, neg_log(p0), radius))
+    f0 = neg_log(p0) if derivatives == "autodiff" else jnp.zeros((), p0.dtype)  # closed form: not read
+    p, _, _ = jax.lax.fori_loop(0, n_iter, body, (p0, f0, radius))
     return p
 
 
@@ -322,8 +416,9 @@ def estimate(z: Array, scenario: Scenario, *, bounds: Bounds,
       resolution: static grid spacing, m. Must resolve the cost's mainlobe (about
         c / (J df) wide in range); the default 100 m suits the default 640 kHz band.
       n_refine: static number of trust-region Newton steps.
-      method: static, how the grid search evaluates eq. 14: "fft" (default; uniform bins) or
-        "direct" (the reference sum). Refinement always uses the exact sum.
+      method: static, how the grid search evaluates eq. 14: "fft" (default; uniform bins),
+        "horner" (exact, uniform bins) or "direct" (the reference sum); see
+        :func:`cost_from_statistic`. Refinement always uses the exact sum.
     Returns:
       [2] m, the estimate.
 
@@ -346,7 +441,9 @@ def estimate_from_statistic(u: Array, scenario: Scenario, *, bounds: Bounds,
     ``trig`` and ``derivatives`` as in :func:`refine` (the defaults are the reference)."""
     pts, _ = grid_points(bounds, resolution)
     pts = pts.astype(jnp.real(u).dtype)
-    cost = cost_from_statistic(u, scenario, pts, method=method, trig=trig)
+    search = lambda: cost_from_statistic(u, scenario, pts, method=method, trig=trig)
+    # "horner": stored before the argmax, whose reduction would otherwise absorb the loop unvectorised
+    cost = materialized(search) if method == "horner" else search()
     p0 = pts[jnp.argmax(cost)]
     return refine(u, scenario, p0, radius=resolution, n_iter=n_refine, bounds=bounds, derivatives=derivatives,
                   trig=trig)
@@ -446,8 +543,10 @@ def cost_multi_from_statistic(u: Array, ms: MultiScenario, points: Array, method
     y = _weighted_statistic_multi(u, ms)
     if method == "fft":
         return jax.vmap(lambda yh: _cost_weighted_fft(yh, ms, points))(y)
+    if method == "horner":
+        return jax.vmap(lambda yh: _cost_weighted_horner(yh, ms, points))(y)
     if method != "direct":
-        raise ValueError(f"method: must be 'direct' or 'fft', got {method!r}")
+        raise ValueError(f"method: must be one of {COST_METHODS}, got {method!r}")
     return jax.vmap(lambda yh: _cost_weighted(yh, ms, points))(y)
 
 
@@ -458,14 +557,16 @@ def estimate_each_from_statistic(u: Array, ms: MultiScenario, *, bounds: Bounds,
 
     u [H,L,J,M] (from :func:`dpd_statistic_multi`) -> [H, 2] m. Emitter h is found from u_h alone.
     """
-    if method not in ("fft", "direct"):
-        raise ValueError(f"method: must be 'direct' or 'fft', got {method!r}")
+    if method not in COST_METHODS:
+        raise ValueError(f"method: must be one of {COST_METHODS}, got {method!r}")
     pts, _ = grid_points(bounds, resolution)
     pts = pts.astype(jnp.real(u).dtype)
     y = _weighted_statistic_multi(u, ms)
 
     def one(yh):
-        cost = _cost_weighted_fft(yh, ms, pts) if method == "fft" else _cost_weighted(yh, ms, pts)
+        cost = (_cost_weighted_fft(yh, ms, pts) if method == "fft" else
+                materialized(lambda: _cost_weighted_horner(yh, ms, pts)) if method == "horner" else
+                _cost_weighted(yh, ms, pts))
         return _refine_weighted(yh, ms, pts[jnp.argmax(cost)], radius=resolution, n_iter=n_refine,
                                 bounds=bounds)
 

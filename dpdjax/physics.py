@@ -38,6 +38,7 @@ from flax import struct
 import dpdjax.maps as maps
 import dpdjax.rng as rng
 from dpdjax.fastmath import cis, check_trig
+from dpdjax.fusion import materialized
 
 Array = jax.Array
 
@@ -671,7 +672,8 @@ class World:
         return jnp.clip(p, -self.half_extent, self.half_extent)
 
 
-def sample_statistic(key: Array, scenario: Scenario, trig: str = "xla") -> Tuple[Array, Array]:
+def sample_statistic(key: Array, scenario: Scenario, trig: str = "xla", materialize: bool = False
+                     ) -> Tuple[Array, Array]:
     """Draw the DPD statistic and the noise estimate directly from their exact distributions.
 
     Equivalent in distribution to ``dpdjax.estimator.dpd_statistic(synthesize(key, sc), sc)``
@@ -684,18 +686,24 @@ def sample_statistic(key: Array, scenario: Scenario, trig: str = "xla") -> Tuple
 
     The normal draws come from :func:`dpdjax.rng.normal` (the same numbers as
     ``jax.random.normal``, cheaper on CPU); ``trig`` is :func:`station_response`'s.
+    ``materialize`` (static): store the mean and the two normal draws before they are
+    combined (:func:`dpdjax.fusion.materialized`): the same draws and the same statistic to the
+    last bit, but on CPU XLA otherwise merges hash, erfinv and phase factors into one slow
+    loop (4x slower here).
 
     Returns:
       (u [L, J, M] complex, sigma_hat^2 [L]). Needs K >= 2 for the noise estimate.
     """
     L, J, K, M = scenario.n_stations, scenario.n_bins, scenario.n_snapshots, scenario.n_elements
     k_u, k_r = jax.random.split(key)
-    mean = scenario.gains[:, None, None] * response(scenario, scenario.emitter, trig)  # [L, J, M]
+    store = materialized if materialize else (lambda fn: fn())
+    mean = store(lambda: scenario.gains[:, None, None] * response(scenario, scenario.emitter, trig))  # [L, J, M]
     real_dtype = jnp.real(mean).dtype
     s_j = jnp.sum(jnp.abs(scenario.waveform) ** 2, axis=-1).astype(real_dtype)
     scale = jnp.sqrt(scenario.noise_var[:, None, None] / (2 * s_j[None, :, None]))
     ku1, ku2 = jax.random.split(k_u)
-    noise = scale * (rng.normal(ku1, mean.shape, real_dtype) + 1j * rng.normal(ku2, mean.shape, real_dtype))
+    n_re, n_im = store(lambda: (rng.normal(ku1, mean.shape, real_dtype), rng.normal(ku2, mean.shape, real_dtype)))
+    noise = scale * (n_re + 1j * n_im)
     dof = max(K - 1, 1) * J * M
     resid = scenario.noise_var * jax.random.gamma(k_r, float(dof), (L,), real_dtype)
     return mean + noise, resid / dof

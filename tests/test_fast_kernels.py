@@ -53,7 +53,8 @@ def test_cis_accuracy_over_its_stated_range():
     np.testing.assert_array_equal(np.asarray(cis(jnp.asarray(x64, jnp.float32).astype(jnp.float32))).shape, (7,))
 
 
-def test_closed_form_newton_terms_equal_autodiff(x64):
+@pytest.mark.parametrize("sums", ["direct", "horner"])
+def test_closed_form_newton_terms_equal_autodiff(x64, sums):
     world = World.default()
     env = LocationEnv(EnvConfig())
     n = 12
@@ -66,7 +67,7 @@ def test_closed_form_newton_terms_equal_autodiff(x64):
         known = known_scenario(world, truth.stations, nh)
         p = jnp.array([30.0, -40.0]) + 300 * jax.random.normal(k_point, (2,), jnp.float64)
         neg_log = lambda q: -jnp.log(cost_from_statistic(u, known, q[None])[0])
-        ours = neg_log_cost_derivatives(u, known, p)
+        ours = neg_log_cost_derivatives(u, known, p, sums=sums)
         ref = (neg_log(p), jax.grad(neg_log)(p), jax.hessian(neg_log)(p))
         return jnp.stack([jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b)) for a, b in zip(ours, ref)])
 
@@ -85,7 +86,8 @@ def test_refine_closed_form_and_polynomial_trig_track_like_the_reference():
     run = lambda **kw: jax.jit(jax.vmap(lambda u, k, p: refine(u, k, p, radius=200.0, n_iter=3,
                                                                 bounds=((-h, h), (-h, h)), **kw)))(u, known, p0)
     ref = run()
-    for kw in [dict(derivatives="closed_form"), dict(derivatives="closed_form", trig="polynomial")]:
+    for kw in [dict(derivatives="closed_form"), dict(derivatives="closed_form", trig="polynomial"),
+               dict(derivatives="horner"), dict(derivatives="horner", trig="polynomial")]:
         d = jnp.linalg.norm(run(**kw) - ref, axis=-1)  # metres: float32 rounding (a step accepted on one
         assert float(jnp.median(d)) < 5e-3 and float(jnp.max(d)) < 1.0, kw  # side of the test, rejected on the other)
     assert float(jnp.max(jnp.abs(ref - p0))) > 10.0  # the steps moved
@@ -142,7 +144,65 @@ def test_fast_environment_follows_the_reference_on_the_same_keys():
     assert float(jnp.mean(jnp.abs(e1 - e0))) < 0.1
 
 
-@pytest.mark.parametrize("field,value", [("trig", "fast"), ("tracker_derivatives", "numeric"), ("reset_refine", -1)])
+@pytest.mark.parametrize("field,value", [("trig", "fast"), ("tracker_derivatives", "numeric"), ("reset_refine", -1),
+                                         ("reset_search", "grid")])
 def test_fast_path_fields_are_checked(field, value):
     with pytest.raises(ValueError, match=field):
         EnvConfig(**{field: value})
+
+
+@pytest.mark.parametrize("trig", ["xla", "polynomial"])
+def test_materialized_statistic_is_the_same_draw(trig):
+    """sample_statistic(materialize=True) stores its mean and normal draws before combining
+    them (the fast path's fusion boundary): the same draws, so the statistic is equal to the
+    last bit (XLA may contract mean + scale * noise into one rounding or two) and the noise
+    estimate is unchanged."""
+    env = LocationEnv(EnvConfig())
+    world = env.default_params().world
+    keys = jax.random.split(jax.random.PRNGKey(3), 64)
+    truth = jax.vmap(world.scenario)(jax.vmap(lambda k: env.sample_starts(k, world))(keys))
+    draw = lambda m: jax.jit(jax.vmap(lambda k, t: sample_statistic(k, t, trig, m)))(keys, truth)
+    (u0, n0), (u1, n1) = draw(False), draw(True)
+    np.testing.assert_array_equal(n1, n0)
+    assert float(jnp.max(jnp.abs(u1 - u0))) <= 2 * float(jnp.finfo(jnp.float32).eps) * float(jnp.max(jnp.abs(u0)))
+
+
+@pytest.mark.parametrize("trig", ["xla", "polynomial"])
+def test_horner_cost_is_the_direct_sum(trig):
+    """Eq. 14 by Horner's rule over the bins equals the direct sum to float32 rounding at grid
+    points, at a station (r = 0) and in float64 to 1e-12; the FFT table is ~1% off."""
+    world = World.default()
+    env = LocationEnv(EnvConfig())
+    keys = jax.random.split(jax.random.PRNGKey(5), 8)
+    st = jax.vmap(env.sample_starts, in_axes=(0, None))(keys, world)
+    u, known = jax.vmap(lambda k, s: env.sense(k, world, world.scenario(s)))(keys, st)
+    pts = jnp.concatenate([jax.random.uniform(jax.random.PRNGKey(6), (200, 2), minval=-5e3, maxval=5e3),
+                           st[0, :1]])  # the last point is episode 0's first station
+    cost = lambda m: jax.jit(jax.vmap(lambda u, k: cost_from_statistic(u, k, pts, method=m, trig=trig)))(u, known)
+    direct, horner = cost("direct"), cost("horner")
+    assert bool(jnp.all(jnp.isfinite(horner)))
+    assert float(jnp.max(jnp.abs(horner - direct) / jnp.max(direct, -1, keepdims=True))) < 1e-5
+    assert float(jnp.max(jnp.abs(cost("fft") - direct) / jnp.max(direct, -1, keepdims=True))) > 1e-4
+
+
+def test_horner_cost_in_float64(x64):
+    world = World.default()
+    env = LocationEnv(EnvConfig())
+    st = env.sample_starts(jax.random.PRNGKey(1), world).astype(jnp.float64)
+    truth = world.scenario(st)
+    u, nh = sample_statistic(jax.random.PRNGKey(2), truth)
+    known = known_scenario(world, truth.stations, nh)
+    pts = jax.random.uniform(jax.random.PRNGKey(3), (50, 2), jnp.float64, -5e3, 5e3)
+    d, h = (cost_from_statistic(u, known, pts, method=m) for m in ("direct", "horner"))
+    np.testing.assert_allclose(h, d, rtol=1e-12 * 32, atol=1e-12 * float(jnp.max(d)))
+
+
+def test_horner_reset_search_finds_the_fft_search_estimate():
+    """The fast path's reset (grid search by Horner's rule) ends where the reference FFT search
+    ends: the same grid point wins, so the refined estimates agree to float32 rounding."""
+    base = EnvConfig()
+    params = LocationEnv(base).default_params()
+    keys = jax.random.split(jax.random.PRNGKey(8), 128)
+    est = lambda cfg: jax.jit(jax.vmap(LocationEnv(cfg).reset, in_axes=(0, None)))(keys, params)[1].estimate
+    d = jnp.linalg.norm(est(dataclasses.replace(base, reset_search="horner")) - est(base), axis=-1)
+    assert float(jnp.median(d)) < 1e-2 and float(jnp.mean(d < 1.0)) >= 0.99, (float(jnp.median(d)), float(jnp.max(d)))
