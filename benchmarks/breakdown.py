@@ -134,7 +134,8 @@ def profile_candidates(n_envs: int, steps: int, repeats: int, env_config: EnvCon
         params = env.default_params()
         programs[name] = jax.jit(lambda k, env=env, params=params: random_rollout(env, params, k, n_envs=n_envs,
                                                                                     steps=steps))
-    L, J, M = env_config.n_stations, 32, 4
+    world = LocationEnv(env_config).default_params().world
+    L, J, M = env_config.n_stations, world.freqs.shape[-1], world.n_elements  # the step's statistic [L, J, M]
     keys = jax.random.split(jax.random.PRNGKey(2), n_envs)
     draws = {"normal draws of one step [2, L, J, M]: jax.random.normal": (
                  jax.jit(jax.vmap(lambda k: jax.random.normal(k, (2, L, J, M)))), keys),

@@ -213,3 +213,33 @@ def test_quick_benchmark_run_writes_the_rows(tmp_path):
     assert rows["crlb_gradient"]["extra"]["max_rel_diff_vs_numpy"] < 1e-2
     assert rows["dpd_cost"]["extra"]["max_rel_diff_vs_numpy"] < 1e-4
     assert e["max_estimate_diff_same_subset_m"] < 1.0  # equal accuracy: the same estimates
+
+
+def test_env_fast_benchmark_times_the_three_programs(tmp_path):
+    """benchmarks.env_fast --quick: the reference, the fast path and the JaxMARL peer, each row's
+    throughput the work over its best round, the ratios from the same rounds."""
+    from benchmarks import env_fast
+    out = tmp_path / "env_fast.json"
+    assert env_fast.main(["--quick", "--out", str(out)]) == 0
+    rows = {r["program"]: r for r in json.loads(out.read_text())["rows"]}
+    assert set(rows) == {"reference", "fast", "jaxmarl_mpe_simple_spread"}
+    for r in rows.values():
+        assert len(r["round_s"]) == 2 and r["best_s"] == min(r["round_s"])
+        np.testing.assert_allclose(r["env_steps_per_s"], r["n_envs"] * r["steps"] / r["best_s"], rtol=1e-12)
+        np.testing.assert_allclose(r["vs_reference"], rows["reference"]["best_s"] / r["best_s"], rtol=1e-12)
+    assert rows["reference"]["vs_reference"] == 1.0
+
+
+def test_time_to_quality_curve_points(tmp_path):
+    """benchmarks.time_to_quality --quick (the test preset): one greedy evaluation per chunk,
+    training wall increasing, first_reach the first point at or below the threshold."""
+    from benchmarks import time_to_quality as ttq
+    assert ttq.main(["--quick", "--configs", "fast", "--out", str(tmp_path)]) == 0
+    d = json.loads((tmp_path / "time_to_quality.json").read_text())
+    (run,) = d["runs"]
+    pts = run["points"]
+    assert [p["update"] for p in pts] == [2, 4] and pts[0]["train_wall_s"] < pts[1]["train_wall_s"]
+    assert all(np.isfinite(p["greedy_final_bound_m"]) for p in pts)
+    assert (tmp_path / "time_to_quality.png").stat().st_size > 0
+    fake = [dict(update=u, train_wall_s=float(u), greedy_final_bound_m=b) for u, b in ((1, 5.0), (2, 2.9), (3, 2.0))]
+    assert ttq.first_reach(fake, 2.939) == dict(update=2, train_wall_s=2.0) and ttq.first_reach(fake, 1.0) is None

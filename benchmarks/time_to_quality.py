@@ -1,0 +1,153 @@
+"""Time to quality: the greedy policy's bound against training wall seconds, for the paper
+preset's trainer with the reference environment and with the environment's fast kernels.
+
+    python -m benchmarks.time_to_quality [--configs reference fast] [--seeds 0] [--eval-every 10]
+                                         [--updates 300] [--out benchmarks/time_to_quality]
+    python -m benchmarks.time_to_quality --quick --out /tmp/ttq       # the test preset, seconds
+
+Configurations (benchmark configurations, not user presets):
+
+* ``reference``: ``PRESETS["paper"]`` exactly (today's trainer, the reference environment);
+* ``fast``: the same learner and hyperparameters with ``EnvConfig.fast()``
+  (:data:`dpdjax.env.FAST_KERNELS`: the same model to rounding, tested in
+  ``tests/test_fast_kernels.py``).
+
+Each (configuration, seed) trains from ``PRNGKey(seed)`` in chunks of ``--eval-every`` updates
+(one compiled chunk, compiled before the clock starts); after every chunk the greedy policy is
+evaluated on the preset's fixed evaluation starts (:func:`dpdjax.evaluation.evaluate`, 256
+episodes; the evaluation is not counted in the training wall). The configurations run one after
+the other in this process, each seed of one configuration then the next configuration, on
+whatever this machine is doing: run it on an idle machine. "Reached" is the first evaluation at
+or below :data:`THRESHOLD_M`, 1.05 x the default map's gradient oracle (2.799 m): 2.939 m. Writes ``OUT/time_to_quality.json`` (every curve point: update, training wall s,
+greedy final bound m, the training rollouts' final bound m) and ``OUT/time_to_quality.png``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import os
+import sys
+import time
+from typing import Dict, List
+
+import jax
+import numpy as np
+
+from dpdjax.cliutil import OneLineParser, ranged, run_command
+from dpdjax.config import PRESETS, TrainConfig
+from dpdjax.evaluation import evaluate
+from dpdjax.plotting import new_figure
+from dpdjax.runio import atomic_write_json
+from dpdjax.train import init_runner, make_chunk, make_components
+
+DEFAULT_OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "time_to_quality")
+ORACLE_M = 2.799  # gradient oracle on the default map, 3 stations (README, "Baselines")
+THRESHOLD_M = 1.05 * ORACLE_M  # "reached": the first greedy evaluation at or below this
+CONFIGS = ("reference", "fast")
+
+
+def configuration(name: str, preset: str = "paper") -> TrainConfig:
+    config = PRESETS[preset].config
+    if name == "fast":
+        return dataclasses.replace(config, env=config.env.fast())
+    if name != "reference":
+        raise ValueError(f"configs: must be among {CONFIGS}, got {name!r}")
+    return config
+
+
+def curve(name: str, seed: int, eval_every: int, updates: int, preset: str, log=print) -> Dict:
+    """One training run's curve: greedy bound after every ``eval_every`` updates vs training wall."""
+    config = dataclasses.replace(configuration(name, preset), n_updates=updates)
+    hp = PRESETS[preset].hparams
+    runner = init_runner(make_components(config), jax.random.PRNGKey(seed), hp)
+    t0 = time.perf_counter()
+    chunk = make_chunk(config, eval_every).lower(runner, hp).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(evaluate(config, runner.params))  # compile the evaluation before the clock
+    wall, points = 0.0, []
+    for done in range(eval_every, updates + 1, eval_every):
+        t0 = time.perf_counter()
+        runner, metrics = chunk(runner, hp)
+        jax.block_until_ready(runner.params)
+        wall += time.perf_counter() - t0
+        greedy, _ = evaluate(config, runner.params)
+        bound = float(np.asarray(greedy.bounds[-1]).mean())
+        points.append(dict(update=done, train_wall_s=wall, greedy_final_bound_m=bound,
+                           training_final_bound_m=float(np.asarray(metrics["final_bound"])[-1])))
+        log(f"  {name} seed {seed}: update {done:4d}  {wall:7.1f} s  greedy {bound:.3f} m")
+    steps = updates * config.env_steps_per_update
+    return dict(config=name, seed=seed, compile_s=compile_s, train_wall_s=wall, env_steps=steps,
+                env_steps_per_s=steps / wall, final_greedy_bound_m=points[-1]["greedy_final_bound_m"], points=points)
+
+
+def first_reach(points: List[Dict], threshold: float) -> Dict | None:
+    for p in points:
+        if p["greedy_final_bound_m"] <= threshold:
+            return dict(update=p["update"], train_wall_s=p["train_wall_s"])
+    return None
+
+
+def plot(runs: List[Dict], threshold: float, path: str) -> None:
+    fig = new_figure(figsize=(7, 4.2))
+    ax = fig.add_subplot(1, 1, 1)
+    colours = {"reference": "tab:blue", "fast": "tab:orange"}
+    for r in runs:
+        xs = [p["train_wall_s"] for p in r["points"]]
+        ys = [p["greedy_final_bound_m"] for p in r["points"]]
+        ax.plot(xs, ys, color=colours.get(r["config"], "k"), lw=1.3,
+                label=f"{r['config']} (seed {r['seed']})")
+    ax.axhline(threshold, color="k", ls="--", lw=0.8, label=f"1.05 x oracle = {threshold:.3f} m")
+    ax.set_xlabel("training wall time (s, evaluation excluded)")
+    ax.set_ylabel("greedy final bound (m), 256 fixed starts")
+    ax.set_ylim(top=min(ax.get_ylim()[1], 3 * threshold))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main(argv=None) -> int:
+    p = OneLineParser(description=__doc__)
+    p.add_argument("--configs", nargs="+", choices=CONFIGS, default=list(CONFIGS))
+    p.add_argument("--seeds", type=ranged(int, 0, 2 ** 32 - 1), nargs="+", default=[0])
+    p.add_argument("--eval-every", type=ranged(int, 1), default=10)
+    p.add_argument("--updates", type=ranged(int, 1), default=None, help="default: the preset's")
+    p.add_argument("--quick", action="store_true", help="the test preset, 4 updates, evaluation every 2")
+    p.add_argument("--out", default=DEFAULT_OUT)
+    a = p.parse_args(argv)
+    preset = "test" if a.quick else "paper"
+    eval_every = 2 if a.quick else a.eval_every
+    updates = 4 if a.quick else (a.updates or PRESETS[preset].config.n_updates)
+    if updates % eval_every:
+        raise ValueError(f"updates: must be a multiple of --eval-every = {eval_every}, got {updates}")
+    os.makedirs(a.out, exist_ok=True)
+    load0 = os.getloadavg()[0]
+    runs = [curve(name, seed, eval_every, updates, preset) for name in a.configs for seed in a.seeds]
+    for r in runs:
+        r["first_reach"] = first_reach(r["points"], THRESHOLD_M)
+    summary = {}
+    for name in a.configs:
+        rs = [r for r in runs if r["config"] == name]
+        reached = [r["first_reach"]["train_wall_s"] for r in rs if r["first_reach"]]
+        summary[name] = dict(seeds=[r["seed"] for r in rs], env_steps_per_s=[r["env_steps_per_s"] for r in rs],
+                             final_greedy_bound_m=[r["final_greedy_bound_m"] for r in rs],
+                             first_reach_wall_s=[r["first_reach"]["train_wall_s"] if r["first_reach"] else None
+                                                 for r in rs],
+                             mean_first_reach_wall_s=float(np.mean(reached)) if len(reached) == len(rs) else None)
+    atomic_write_json(os.path.join(a.out, "time_to_quality.json"), dict(
+        preset=preset, threshold_m=THRESHOLD_M, oracle_m=ORACLE_M, eval_every=eval_every, updates=updates,
+        runs=runs, summary=summary, device=str(jax.devices()[0]), cpu_count=os.cpu_count(), jax=jax.__version__,
+        load_average=[load0, os.getloadavg()[0]],
+        date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")))
+    plot(runs, THRESHOLD_M, os.path.join(a.out, "time_to_quality.png"))
+    for name, s in summary.items():
+        print(f"{name}: env-steps/s {', '.join(f'{v:,.0f}' for v in s['env_steps_per_s'])}; final greedy "
+              f"{', '.join(f'{v:.3f}' for v in s['final_greedy_bound_m'])} m; first <= {THRESHOLD_M:.3f} m at "
+              f"{', '.join('never' if v is None else f'{v:.0f} s' for v in s['first_reach_wall_s'])}")
+    print(f"wrote {a.out}/time_to_quality.json, .png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_command(main))
