@@ -307,7 +307,7 @@ def _horner_sums(t: Array, z: Array, weights) -> Tuple[Array, ...]:
 def _neg_log_derivatives_from(y: Array, scenario, p: Array, trig: str, sums: str) -> Tuple[Array, Array, Array]:
     """The closed form of :func:`_neg_log_derivatives_weighted`; ``sums`` (static): the six
     weighted sums over bins as element-wise products and reductions ("direct", the former
-    form) or by Horner's rule in z_l = exp(i df_k r_l) with the bins unrolled ("horner", uniform
+    form) or by Horner's rule in z_l = exp(i dk r_l), dk = k_1 - k_0, with the bins unrolled ("horner", uniform
     bins; no reductions over the short axes, which XLA's CPU backend runs slowly). With
     uniform bins k_j = k_0 + j dk, every sum of station l carries the factor exp(i k_0 r_l),
     which cancels in C and its derivatives (they pair each sum with a conjugate one), so

@@ -337,7 +337,7 @@ def test_a_finished_run_of_an_older_config_is_reused_not_refused(tmp_path):
     from experiments.runs import train_run_dir
     p = PRESETS["test"]
     saved = run_config(p.config, p.hparams, preset="test", seed=0)
-    for field in ("trig", "tracker_derivatives", "reset_refine", "materialize"):  # fields added later
+    for field in ("trig", "tracker_derivatives", "reset_refine", "materialize", "reset_search"):  # fields added later
         del saved["train"]["env"][field]
     (tmp_path / "config.json").write_text(json.dumps(saved))
     (tmp_path / "summary.json").write_text("{}")
