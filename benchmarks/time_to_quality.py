@@ -100,7 +100,7 @@ def plot(runs: List[Dict], threshold: float, path: str) -> None:
     ax.axhline(threshold, color="k", ls="--", lw=0.8, label=f"1.05 x oracle = {threshold:.3f} m")
     ax.set_xlabel("training wall time (s, evaluation excluded)")
     ax.set_ylabel("greedy final bound (m), 256 fixed starts")
-    ax.set_ylim(top=min(ax.get_ylim()[1], 3 * threshold))
+    ax.set_ylim(0.9 * threshold, 1.6 * threshold)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
