@@ -18,7 +18,10 @@ evaluated on the preset's fixed evaluation starts (:func:`dpdjax.evaluation.eval
 episodes; the evaluation is not counted in the training wall). The configurations run one after
 the other in this process, each seed of one configuration then the next configuration, on
 whatever this machine is doing: run it on an idle machine. "Reached" is the first evaluation at
-or below :data:`THRESHOLD_M`, 1.05 x the default map's gradient oracle (2.799 m): 2.939 m. Writes ``OUT/time_to_quality.json`` (every curve point: update, training wall s,
+or below :data:`THRESHOLD_M`, 1.05 x the default map's gradient oracle (2.799 m): 2.939 m.
+``--include`` adds the runs of earlier ``time_to_quality.json`` files (same preset, updates and
+evaluation interval) to the summary, the fast-vs-reference comparison (Welch's test, seeds as
+the unit) and the plot. Writes ``OUT/time_to_quality.json`` (every curve point: update, training wall s,
 greedy final bound m, the training rollouts' final bound m) and ``OUT/time_to_quality.png``.
 """
 
@@ -26,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import json
 import os
 import sys
 import time
@@ -40,6 +44,7 @@ from dpdjax.evaluation import evaluate
 from dpdjax.plotting import new_figure
 from dpdjax.runio import atomic_write_json
 from dpdjax.train import init_runner, make_chunk, make_components
+from experiments import stats
 
 DEFAULT_OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "time_to_quality")
 ORACLE_M = 2.799  # gradient oracle on the default map, 3 stations (README, "Baselines")
@@ -113,6 +118,8 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=ranged(int, 0, 2 ** 32 - 1), nargs="+", default=[0])
     p.add_argument("--eval-every", type=ranged(int, 1), default=10)
     p.add_argument("--updates", type=ranged(int, 1), default=None, help="default: the preset's")
+    p.add_argument("--include", nargs="*", default=[],
+                   help="earlier time_to_quality.json files whose runs join this one's summary and plot")
     p.add_argument("--quick", action="store_true", help="the test preset, 4 updates, evaluation every 2")
     p.add_argument("--out", default=DEFAULT_OUT)
     a = p.parse_args(argv)
@@ -123,18 +130,34 @@ def main(argv=None) -> int:
         raise ValueError(f"updates: must be a multiple of --eval-every = {eval_every}, got {updates}")
     os.makedirs(a.out, exist_ok=True)
     load0 = os.getloadavg()[0]
-    runs = [curve(name, seed, eval_every, updates, preset) for name in a.configs for seed in a.seeds]
+    included = []
+    for path in a.include:
+        with open(path) as f:
+            earlier = json.load(f)
+        if (earlier["preset"], earlier["eval_every"], earlier["updates"]) != (preset, eval_every, updates):
+            raise ValueError(f"include: {path} has another preset, --eval-every or --updates")
+        included += [dict(r, included_from=earlier["date"]) for r in earlier["runs"]]
+    runs = included + [curve(name, seed, eval_every, updates, preset) for name in a.configs for seed in a.seeds]
     for r in runs:
         r["first_reach"] = first_reach(r["points"], THRESHOLD_M)
     summary = {}
-    for name in a.configs:
-        rs = [r for r in runs if r["config"] == name]
+    for name in sorted({r["config"] for r in runs}, key=CONFIGS.index):
+        rs = sorted((r for r in runs if r["config"] == name), key=lambda r: r["seed"])
         reached = [r["first_reach"]["train_wall_s"] for r in rs if r["first_reach"]]
         summary[name] = dict(seeds=[r["seed"] for r in rs], env_steps_per_s=[r["env_steps_per_s"] for r in rs],
                              final_greedy_bound_m=[r["final_greedy_bound_m"] for r in rs],
                              first_reach_wall_s=[r["first_reach"]["train_wall_s"] if r["first_reach"] else None
                                                  for r in rs],
                              mean_first_reach_wall_s=float(np.mean(reached)) if len(reached) == len(rs) else None)
+    if len(summary) == 2:  # fast against reference, seeds as the unit (Welch)
+        ref, fast = summary["reference"], summary["fast"]
+        summary["fast_vs_reference"] = dict(
+            env_steps_per_s_ratio=float(np.mean(fast["env_steps_per_s"]) / np.mean(ref["env_steps_per_s"])),
+            final_bound_welch=stats.welch(fast["final_greedy_bound_m"], ref["final_greedy_bound_m"]),
+            first_reach_welch=(stats.welch(fast["first_reach_wall_s"], ref["first_reach_wall_s"])
+                               if None not in fast["first_reach_wall_s"] + ref["first_reach_wall_s"] else None),
+            first_reach_wall_ratio=(fast["mean_first_reach_wall_s"] / ref["mean_first_reach_wall_s"]
+                                    if fast["mean_first_reach_wall_s"] and ref["mean_first_reach_wall_s"] else None))
     atomic_write_json(os.path.join(a.out, "time_to_quality.json"), dict(
         preset=preset, threshold_m=THRESHOLD_M, oracle_m=ORACLE_M, eval_every=eval_every, updates=updates,
         runs=runs, summary=summary, device=str(jax.devices()[0]), cpu_count=os.cpu_count(), jax=jax.__version__,
@@ -142,6 +165,11 @@ def main(argv=None) -> int:
         date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")))
     plot(runs, THRESHOLD_M, os.path.join(a.out, "time_to_quality.png"))
     for name, s in summary.items():
+        if name == "fast_vs_reference":
+            print(f"fast / reference: env-steps/s x{s['env_steps_per_s_ratio']:.2f}; first-reach wall x"
+                  f"{s['first_reach_wall_ratio'] or float('nan'):.2f}; final bound difference "
+                  f"{s['final_bound_welch']['difference']:+.3f} +- {s['final_bound_welch']['standard_error']:.3f} m")
+            continue
         print(f"{name}: env-steps/s {', '.join(f'{v:,.0f}' for v in s['env_steps_per_s'])}; final greedy "
               f"{', '.join(f'{v:.3f}' for v in s['final_greedy_bound_m'])} m; first <= {THRESHOLD_M:.3f} m at "
               f"{', '.join('never' if v is None else f'{v:.0f} s' for v in s['first_reach_wall_s'])}")

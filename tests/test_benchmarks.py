@@ -234,9 +234,18 @@ def test_time_to_quality_curve_points(tmp_path):
     """benchmarks.time_to_quality --quick (the test preset): one greedy evaluation per chunk,
     training wall increasing, first_reach the first point at or below the threshold."""
     from benchmarks import time_to_quality as ttq
-    assert ttq.main(["--quick", "--configs", "fast", "--out", str(tmp_path)]) == 0
+    fake_ref = dict(config="reference", seed=7, env_steps_per_s=100.0, final_greedy_bound_m=3.0,
+                    points=[dict(update=2, train_wall_s=1.0, greedy_final_bound_m=4.0),
+                            dict(update=4, train_wall_s=2.0, greedy_final_bound_m=3.0)])
+    earlier = tmp_path / "earlier.json"
+    earlier.write_text(json.dumps(dict(preset="test", eval_every=2, updates=4, date="then", runs=[fake_ref])))
+    assert ttq.main(["--quick", "--configs", "fast", "--include", str(earlier), "--out", str(tmp_path)]) == 0
     d = json.loads((tmp_path / "time_to_quality.json").read_text())
-    (run,) = d["runs"]
+    included, run = d["runs"]
+    assert included["included_from"] == "then" and included["first_reach"] is None  # 3.0 m > 2.939 m
+    assert set(d["summary"]) == {"reference", "fast", "fast_vs_reference"}
+    ratio = d["summary"]["fast_vs_reference"]["env_steps_per_s_ratio"]
+    np.testing.assert_allclose(ratio, run["env_steps_per_s"] / 100.0, rtol=1e-12)
     pts = run["points"]
     assert [p["update"] for p in pts] == [2, 4] and pts[0]["train_wall_s"] < pts[1]["train_wall_s"]
     assert all(np.isfinite(p["greedy_final_bound_m"]) for p in pts)
