@@ -169,8 +169,8 @@ def test_materialized_statistic_is_the_same_draw(trig):
 
 @pytest.mark.parametrize("trig", ["xla", "polynomial"])
 def test_horner_cost_is_the_direct_sum(trig):
-    """Eq. 14 by Horner's rule over the bins equals the direct sum to float32 rounding at grid
-    points, at a station (r = 0) and in float64 to 1e-12; the FFT table is ~1% off."""
+    """Eq. 14 by Horner's rule over the bins equals the direct sum to float32 rounding at random
+    points and at a station (r = 0); the FFT table is ~1% off (float64: the next test)."""
     world = World.default()
     env = LocationEnv(EnvConfig())
     keys = jax.random.split(jax.random.PRNGKey(5), 8)
