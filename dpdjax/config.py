@@ -230,6 +230,18 @@ PRESETS: Dict[str, Preset] = {p.name: p for p in (
            _PAPER_HPARAMS, description="the paper's scenario on random maps with a random emitter"),
 )}
 
+# The paper's scenario trained for time to quality (benchmarks/time_to_quality.py): the
+# environment's fast kernels (the same model to rounding), GRU / MLP width 32 instead of 64,
+# one epoch in four minibatches of 32 episodes instead of two epochs in two, twice the learning
+# rate, and 400 updates. The networks' work per environment step is about a third of paper's
+# (the forward and backward passes are bound by their GEMMs' arithmetic on a CPU), so an update
+# takes about a quarter of the time.
+PRESETS["paper_fast"] = Preset(
+    "paper_fast", dataclasses.replace(_paper_config(), env=_paper_config().env.fast(), hidden=32, n_epochs=1,
+                                      n_minibatches=4, n_updates=400),
+    dataclasses.replace(_PAPER_HPARAMS, lr=2e-3),
+    description="the paper's scenario trained for time to quality, ~4 minutes on 2 cores")
+
 
 def _general_config(n_stations: int) -> TrainConfig:
     # The generalist: the paper's stations and moves on a distribution of maps (random low-SNR

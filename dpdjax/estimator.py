@@ -271,26 +271,6 @@ def neg_log_cost_derivatives(u: Array, scenario: Scenario, p: Array, trig: str =
     return _neg_log_derivatives_from(_weighted_statistic(u, scenario), scenario, p, trig, sums)
 
 
-def _neg_log_derivatives_weighted(y: Array, scenario, p: Array, trig: str = "xla") -> Tuple[Array, Array, Array]:
-    """:func:`neg_log_cost_derivatives` on the weighted statistic y [L,J,M].
-
-    Per station l, with r the range, e the unit vector from the station to p, a the array
-    axis, c = a.e the direction cosine, k_j = w_j / c0 and q_m = kappa d_m, each term of the
-    beam b_l = sum_jm exp(i phi_jm) y_ljm has phase phi_jm = k_j r - q_m c, so
-
-        grad b = i (S_k grad r - S_q grad c),
-        hess b = i (S_k hess r - S_q hess c) - (S_kk rr' - S_kq (rc' + cr') + S_qq cc'),
-
-    with S_w = sum_jm w_jm exp(i phi_jm) y_ljm for the weights w in {1, k, q, kk, kq, qq},
-    grad r = e, hess r = (I - ee')/r, grad c = (a - c e)/r,
-    hess c = (3c ee' - (ae' + ea') - c I)/r^2. Then C = sum_l |b_l|^2,
-    grad C = 2 sum Re(conj(b) grad b), hess C = 2 sum Re(conj(grad b) grad b' + conj(b) hess b),
-    and -log C has gradient -grad C / C and Hessian -hess C / C + grad C grad C' / C^2.
-    A point on a station (r = 0) is treated as 1 m from it along +x.
-    """
-    return _neg_log_derivatives_from(y, scenario, p, trig, sums="direct")
-
-
 def _horner_sums(t: Array, z: Array, weights) -> Tuple[Array, ...]:
     """sum_j w_j t_j z^j for each weight vector w in ``weights`` ([J] arrays), by Horner's rule
     unrolled over the bins j: t [L, J] complex, z [L] complex -> one [L] array per weight."""
@@ -305,7 +285,23 @@ def _horner_sums(t: Array, z: Array, weights) -> Tuple[Array, ...]:
 
 
 def _neg_log_derivatives_from(y: Array, scenario, p: Array, trig: str, sums: str) -> Tuple[Array, Array, Array]:
-    """The closed form of :func:`_neg_log_derivatives_weighted`; ``sums`` (static): the six
+    """:func:`neg_log_cost_derivatives` on the weighted statistic y [L,J,M] in closed form.
+
+    Per station l, with r the range, e the unit vector from the station to p, a the array
+    axis, c = a.e the direction cosine, k_j = w_j / c0 and q_m = kappa d_m, each term of the
+    beam b_l = sum_jm exp(i phi_jm) y_ljm has phase phi_jm = k_j r - q_m c, so
+
+        grad b = i (S_k grad r - S_q grad c),
+        hess b = i (S_k hess r - S_q hess c) - (S_kk rr' - S_kq (rc' + cr') + S_qq cc'),
+
+    with S_w = sum_jm w_jm exp(i phi_jm) y_ljm for the weights w in {1, k, q, kk, kq, qq},
+    grad r = e, hess r = (I - ee')/r, grad c = (a - c e)/r,
+    hess c = (3c ee' - (ae' + ea') - c I)/r^2. Then C = sum_l |b_l|^2,
+    grad C = 2 sum Re(conj(b) grad b), hess C = 2 sum Re(conj(grad b) grad b' + conj(b) hess b),
+    and -log C has gradient -grad C / C and Hessian -hess C / C + grad C grad C' / C^2.
+    A point on a station (r = 0) is treated as 1 m from it along +x.
+
+    ``sums`` (static): the six
     weighted sums over bins as element-wise products and reductions ("direct", the former
     form) or by Horner's rule in z_l = exp(i dk r_l), dk = k_1 - k_0, with the bins unrolled ("horner", uniform
     bins; no reductions over the short axes, which XLA's CPU backend runs slowly). With

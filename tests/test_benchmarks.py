@@ -9,6 +9,7 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from benchmarks import numpy_reference as ref
 from benchmarks.run import QUICK, expected_rows
@@ -252,3 +253,23 @@ def test_time_to_quality_curve_points(tmp_path):
     assert (tmp_path / "time_to_quality.png").stat().st_size > 0
     fake = [dict(update=u, train_wall_s=float(u), greedy_final_bound_m=b) for u, b in ((1, 5.0), (2, 2.9), (3, 2.0))]
     assert ttq.first_reach(fake, 2.939) == dict(update=2, train_wall_s=2.0) and ttq.first_reach(fake, 1.0) is None
+
+
+def test_time_to_quality_successor_is_paper_fast():
+    """The successor configuration is the paper_fast preset; its --quick form applies the same
+    changes (fields and hyperparameters) to the test preset, with the fast environment."""
+    import dataclasses
+
+    from benchmarks import time_to_quality as ttq
+    from dpdjax.config import PRESETS
+    assert ttq.configuration("paper_fast") == (PRESETS["paper_fast"].config, PRESETS["paper_fast"].hparams)
+    changes, hp_changes = ttq.successor_changes()
+    assert changes == dict(hidden=32, n_epochs=1, n_minibatches=4) and hp_changes == dict(lr=2e-3)
+    assert PRESETS["paper_fast"].config == dataclasses.replace(
+        PRESETS["paper"].config, env=PRESETS["paper"].config.env.fast(), n_updates=400, **changes)
+    config, hp = ttq.configuration("paper_fast", "test")
+    test = PRESETS["test"]
+    assert config == dataclasses.replace(test.config, env=test.config.env.fast(), **changes)
+    assert hp == dataclasses.replace(test.hparams, lr=2e-3)
+    with pytest.raises(ValueError, match="^configs"):
+        ttq.configuration("bogus")
