@@ -232,15 +232,17 @@ PRESETS: Dict[str, Preset] = {p.name: p for p in (
 
 # The paper's scenario trained for time to quality (benchmarks/time_to_quality.py): the
 # environment's fast kernels (the same model to rounding), GRU / MLP width 32 instead of 64,
-# one epoch in four minibatches of 32 episodes instead of two epochs in two, twice the learning
-# rate, and 400 updates. The networks' arithmetic per environment step is roughly a fifth of
-# paper's (estimated from the layer sizes; on a CPU the forward and backward passes are bound by
-# their GEMMs' arithmetic), and an update takes 0.4x the time (0.64 against 1.62 s measured
-# interleaved on the 2-core VM; the environment is then ~42% of it).
+# one epoch in four minibatches of 32 episodes instead of two epochs in two, three times the
+# learning rate, and 400 updates. The networks' arithmetic per environment step is roughly a
+# fifth of paper's (estimated from the layer sizes; on a CPU the forward and backward passes are
+# bound by their GEMMs' arithmetic), and an update takes 0.4x the time (0.64 against 1.62 s
+# measured interleaved on the 2-core VM; the environment is then ~42% of it). The learning rate
+# was screened on seeds 0-2 (first greedy bound <= 2.939 m at updates 170, 130, 150 with 2e-3;
+# 120, 140, 120 with 3e-3; 4e-3 on seeds 0-1: 110, 140; docs/design.md section 7).
 PRESETS["paper_fast"] = Preset(
     "paper_fast", dataclasses.replace(_paper_config(), env=_paper_config().env.fast(), hidden=32, n_epochs=1,
                                       n_minibatches=4, n_updates=400),
-    dataclasses.replace(_PAPER_HPARAMS, lr=2e-3),
+    dataclasses.replace(_PAPER_HPARAMS, lr=3e-3),
     description="the paper's scenario trained for time to quality, ~5 minutes on 2 cores")
 
 
