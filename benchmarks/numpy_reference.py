@@ -365,8 +365,60 @@ def error_bounds_closed_form(world: NpWorld, stations: np.ndarray) -> np.ndarray
                                     freqs=world.freqs, n_elements=world.n_elements, carrier_hz=world.carrier_hz)
 
 
-def error_bound_gradients(world: NpWorld, stations: np.ndarray, step: float = 0.01) -> np.ndarray:
-    """Central-difference gradients of :func:`error_bounds_closed_form` w.r.t. the stations.  [G, L, 2] m/m.
+def error_bounds_direct(world: NpWorld, stations: np.ndarray, dtype=np.float64) -> np.ndarray:
+    """:func:`error_bounds_closed_form` without the terms the bound does not use, as
+    ``dpdjax.crlb.error_bounds`` computes it: |b|^2 from the range (no gain phase), the broadside
+    axes as vectors (no arctan2, cos, sin), the region axis leading and the geometries minor
+    ([L, G] arrays), in-place updates where they save a temporary.  stations [G, L, 2] m -> [G] m.
+    ``dtype``: float64 (the baseline) or float32."""
+    st = np.asarray(stations, dtype)
+    x, y = np.ascontiguousarray(st[..., 0].T), np.ascontiguousarray(st[..., 1].T)  # [L, G]
+    col = lambda a: np.asarray(a, dtype).reshape((-1, 1, 1))
+    c, s = col(np.cos(world.region_angles)), col(np.sin(world.region_angles))
+    rx, ry = x - col(world.region_centres[:, 0]), y - col(world.region_centres[:, 1])  # [R, L, G]
+    u = (rx * c + ry * s) / col(world.region_scales[:, 0])
+    v = (ry * c - rx * s) / col(world.region_scales[:, 1])
+    u *= u
+    v *= v
+    u += v
+    u *= -0.5
+    np.exp(u, out=u)
+    u *= col(world.region_db)
+    inv_noise_var = np.exp(u.sum(0) * float(-np.log(10.0) / 10.0))  # 1 / sigma^2, [L, G]
+    dx, dy = float(world.emitter[0]) - x, float(world.emitter[1]) - y  # Python floats keep ``dtype``
+    sq = dx * dx + dy * dy
+    lam = SPEED_OF_LIGHT / world.carrier_hz
+    gain2 = float(10.0 ** (world.snr_db / 20.0) * world.ref_distance) ** 2 / np.maximum(sq, lam ** 2)
+    pos = sq > 0
+    r = np.sqrt(np.where(pos, sq, 1.0))
+    ex, ey = np.where(pos, dx / r, 1.0), np.where(pos, dy / r, 0.0)
+    r = np.maximum(np.where(pos, r, 0.0), MIN_RANGE)
+    q2 = x * x + y * y  # the axis: direction to the centre turned by +90 degrees, (y, -x) / |p|
+    qp = q2 > 0
+    q = np.sqrt(np.where(qp, q2, 1.0))
+    ax, ay = np.where(qp, y / q, 0.0), np.where(qp, -x / q, 1.0)
+    sin_g = ay * ex - ax * ey
+    energy, b2 = (float(v) for v in waveform_constants(world.waveform, world.freqs))
+    d = element_offsets(world.n_elements, world.carrier_hz)
+    kappa = 2 * np.pi * world.carrier_hz / SPEED_OF_LIGHT
+    eta = gain2 * inv_noise_var
+    eta *= 2 * energy
+    bearing = eta * float(kappa ** 2 * np.sum(d ** 2)) * (sin_g * sin_g) / (r * r)
+    rng = eta * (world.n_elements * b2 / SPEED_OF_LIGHT ** 2)
+    exx, eyy, exy = ex * ex, ey * ey, ex * ey
+    f00 = (bearing * eyy + rng * exx).sum(0)
+    f11 = (bearing * exx + rng * eyy).sum(0)
+    f01 = ((rng - bearing) * exy).sum(0)
+    det = f00 * f11 - f01 * f01
+    tr = f00 + f11
+    ok = (det > 1e-12 * tr ** 2) & (tr > 0)
+    return np.where(ok, np.sqrt(np.where(ok, tr / np.where(ok, det, 1.0), 1.0)), np.inf)
+
+
+def error_bound_gradients(world: NpWorld, stations: np.ndarray, step: float = 0.01,
+                          bounds=error_bounds_closed_form) -> np.ndarray:
+    """Central-difference gradients of ``bounds`` (:func:`error_bounds_closed_form`, or
+    :func:`error_bounds_direct`) w.r.t. the stations.  [G, L, 2] m/m.
 
     All 4L perturbed geometries of all G geometries go through one vectorised call.
     """
@@ -374,7 +426,7 @@ def error_bound_gradients(world: NpWorld, stations: np.ndarray, step: float = 0.
     G, L, _ = stations.shape
     eye = np.eye(2 * L).reshape(2 * L, L, 2) * step  # one coordinate perturbed per row
     pert = np.concatenate([stations[:, None] + eye, stations[:, None] - eye], axis=1)  # [G, 4L, L, 2]
-    b = error_bounds_closed_form(world, pert.reshape(G * 4 * L, L, 2)).reshape(G, 2, 2 * L)
+    b = bounds(world, pert.reshape(G * 4 * L, L, 2)).reshape(G, 2, 2 * L)
     return ((b[:, 0] - b[:, 1]) / (2 * step)).reshape(G, L, 2)
 
 

@@ -43,6 +43,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy is imported (
 import argparse
 import dataclasses
 import datetime
+import functools
 import math
 import platform
 import sys
@@ -60,7 +61,7 @@ from benchmarks import numpy_reference as ref
 from benchmarks.env_throughput import rollout_program
 from dpdjax.cliutil import OneLineParser, ranged, run_command
 from dpdjax.config import PRESETS, HParams, TrainConfig
-from dpdjax.crlb import crlb, error_bound
+from dpdjax.crlb import crlb, error_bound, error_bounds
 from dpdjax.env import EnvConfig, EnvState, LocationEnv
 from dpdjax.estimator import DEFAULT_N_REFINE, DEFAULT_RESOLUTION, dpd_cost, estimate, grid_points
 from dpdjax.physics import World, sample_statistic, synthesize
@@ -121,7 +122,8 @@ def expected_rows(sizes: Sizes, groups=GROUPS) -> List[str]:
     """Names of the rows a run with ``sizes`` writes, in order."""
     names = {
         "crlb": ["crlb_error_bound", "crlb_error_bound_numpy_same", "crlb_eq15_jax", "crlb_gradient",
-                 "crlb_gradient_numpy_same"],
+                 "crlb_gradient_numpy_same", "crlb_error_bounds", "crlb_error_bounds_numpy_same",
+                 "crlb_gradient_batched", "crlb_gradient_batched_numpy_same"],
         "dpd": ["dpd_estimate", "dpd_estimate_numpy_same", "dpd_cost"],
         "env": [f"env_steps_{n}" for n in sizes.env_n_envs] + ["env_steps_numpy_same"],
         "train": ["train_paper", "train_compile"],
@@ -276,7 +278,66 @@ def bench_crlb(sizes: Sizes) -> Dict:
                     baseline_kind="same algorithm", target="(report ratio)",
                     extra=dict(geometries=n_all, seconds=t_g, numpy_seconds=t_gs, numpy_cpu_seconds=cpu_gs,
                                bounds_per_gradient=4 * CRLB_L, max_rel_diff_vs_numpy=gs_err)))
+    rows += bench_crlb_batched(sizes, world, nworld, st, st_np, b_np, t_np)
     return dict(rows=rows)
+
+
+def bench_crlb_batched(sizes: Sizes, world, nworld, st, st_np, b_np, t_np) -> List[Dict]:
+    """The rows of ``dpdjax.crlb.error_bounds`` (the batch laid out with the geometries minor)
+    and its gradient, against the textbook eq. 15 loop (``b_np``, ``t_np`` of :func:`bench_crlb`)
+    and against the same algorithm written well in NumPy (``numpy_reference.error_bounds_direct``,
+    float64; its float32 time is recorded too)."""
+    G, n_np = sizes.crlb_geometries, sizes.crlb_numpy
+    log(f"crlb: error_bounds (geometries minor), {G} geometries")
+    fn = jax.jit(error_bounds)
+    compile_s, t_b, b_b = jax_time(fn, world, st, repeats=max(20, sizes.repeats))
+    err = float(np.max(np.abs(np.asarray(b_b[:n_np]) - b_np) / b_np))
+    rows = [row("crlb_error_bounds", group="crlb",
+                what="dpdjax.crlb.error_bounds (closed form, the batch with geometries minor), jit, f32",
+                dpdjax=G / t_b, baseline=1.0 / t_np, units="geometries/s",
+                baseline_what=f"NumPy eq. 15 loop, explicit P_perp, f64 ({n_np} geometries)",
+                baseline_kind="textbook", target="(report ratio)",
+                extra=dict(geometries=G, compile_s=compile_s, seconds=t_b, max_rel_diff_vs_numpy=err))]
+    log("crlb: the same batch in NumPy (error_bounds_direct), f64 and f32")
+    reps = max(20, sizes.repeats)
+    t_same, cpu_same = best_of(ref.error_bounds_direct, nworld, st_np, repeats=reps)
+    t_same32, _ = best_of(ref.error_bounds_direct, nworld, st_np, np.float32, repeats=reps)
+    b_same = ref.error_bounds_direct(nworld, st_np)
+    err_same = float(np.max(np.abs(np.asarray(b_b) - b_same) / b_same))
+    rows.append(row("crlb_error_bounds_numpy_same", group="crlb",
+                    what="dpdjax.crlb.error_bounds, jit, f32 (the crlb_error_bounds figure)",
+                    dpdjax=G / t_b, baseline=G / t_same, units="geometries/s",
+                    baseline_what=f"NumPy error_bounds_direct (the same terms, geometries minor, in-place), one call "
+                                  f"over the {G} geometries, f64",
+                    baseline_kind="same algorithm", target=">= 5x", target_kind="ratio", target_value=5.0,
+                    extra=dict(geometries=G, seconds=t_b, numpy_seconds=t_same, numpy_cpu_seconds=cpu_same,
+                               numpy_f32_seconds=t_same32, ratio_vs_numpy_f32=t_same32 / t_b,
+                               max_rel_diff_vs_numpy=err_same)))
+
+    log(f"crlb: gradient of error_bounds, {G} geometries")
+    gfn = jax.jit(jax.grad(lambda w, s: jnp.sum(error_bounds(w, s)), argnums=1))
+    compile_g, t_g, g_b = jax_time(gfn, world, st, repeats=max(20, sizes.repeats))
+    direct_grads = functools.partial(ref.error_bound_gradients, bounds=ref.error_bounds_direct)
+    t_gs, cpu_gs = best_of(direct_grads, nworld, st_np, repeats=max(5, sizes.repeats))
+    g_same = direct_grads(nworld, st_np)
+    g_err = float(np.max(np.linalg.norm((np.asarray(g_b) - g_same).reshape(G, -1), axis=1)
+                         / np.linalg.norm(g_same.reshape(G, -1), axis=1)))
+    rows.append(row("crlb_gradient_batched", group="crlb",
+                    what="jax.grad of sum(error_bounds) w.r.t. the stations (every geometry's gradient), jit, f32",
+                    dpdjax=G / t_g, baseline=1.0 / t_np / (4 * CRLB_L), units="gradients/s",
+                    baseline_what=f"NumPy central differences, {4 * CRLB_L} eq. 15 calls each, f64 "
+                                  f"(from the eq. 15 loop's time per geometry)",
+                    baseline_kind="textbook", target="(report ratio)",
+                    extra=dict(compile_s=compile_g, seconds=t_g, max_rel_diff_vs_numpy=g_err)))
+    rows.append(row("crlb_gradient_batched_numpy_same", group="crlb",
+                    what="jax.grad of sum(error_bounds), jit, f32 (the crlb_gradient_batched figure)",
+                    dpdjax=G / t_g, baseline=G / t_gs, units="gradients/s",
+                    baseline_what=f"NumPy central differences (1 cm) of error_bounds_direct: all {4 * CRLB_L} "
+                                  f"perturbed geometries of all {G} in one call, f64",
+                    baseline_kind="same algorithm", target="(report ratio)",
+                    extra=dict(geometries=G, seconds=t_g, numpy_seconds=t_gs, numpy_cpu_seconds=cpu_gs,
+                               bounds_per_gradient=4 * CRLB_L, max_rel_diff_vs_numpy=g_err)))
+    return rows
 
 
 # ---------------------------------------------------------------------------------------
@@ -740,6 +801,9 @@ def print_table(result: Dict) -> None:
         if r["name"].startswith("crlb"):
             print(f"  {r['name']}: max relative difference from the NumPy f64 reference "
                   f"{e['max_rel_diff_vs_numpy']:.2g}")
+        if r["name"] == "crlb_error_bounds_numpy_same":
+            print(f"  crlb_error_bounds_numpy_same: against the same NumPy code in float32 "
+                  f"{e['ratio_vs_numpy_f32']:.1f}x")
     t = result.get("tables", {})
     for key, label in (("train_scaling_envs", "n_envs"), ("train_scaling_stations", "n_stations")):
         if t.get(key):

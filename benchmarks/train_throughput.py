@@ -23,16 +23,16 @@ from dpdjax.timing import best_of
 from dpdjax.train import init_runner, make_chunk, make_components
 
 
-def measure(preset: str = "paper", updates: int = 5, n_devices: int = 1) -> dict:
+def measure(preset: str = "paper", updates: int = 5, n_devices: int = 1, repeats: int = 1) -> dict:
     """env-steps/s of a compiled chunk of ``updates`` updates of the preset (one warm-up call,
-    then one timed), its episodes split over ``n_devices`` devices (1: no mesh)."""
+    then the best of ``repeats`` timed), its episodes split over ``n_devices`` devices (1: no mesh)."""
     config, hp = PRESETS[preset].config, PRESETS[preset].hparams
     mesh = episode_mesh(n_devices) if n_devices > 1 else None
     runner = replicate(init_runner(make_components(config, mesh), jax.random.PRNGKey(0), hp), mesh)
     t0 = time.perf_counter()
     compiled = make_chunk(config, updates, mesh).lower(runner, hp).compile()
     compile_s = time.perf_counter() - t0
-    dt, cpu = best_of(compiled, runner, hp, repeats=1)
+    dt, cpu = best_of(compiled, runner, hp, repeats=repeats)
     steps = updates * config.env_steps_per_update
     return dict(preset=preset, devices=n_devices, updates=updates, n_envs=config.n_envs, t_max=config.env.t_max,
                 seconds=dt, cpu_seconds=cpu, compile_s=compile_s, env_steps_per_s=steps / dt,

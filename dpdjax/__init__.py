@@ -4,7 +4,8 @@ multi-agent RL trainer that learns station geometry (Li et al. 2021, corrected a
 Public API (re-exported here):
   physics:   Scenario, World, make_scenario, mean_signal, synthesize
   estimator: dpd_cost, estimate, rmse
-  crlb:      crlb (eq. 15), crlb_fim (Slepian-Bangs), fisher_information (closed form), error_bound
+  crlb:      crlb (eq. 15), crlb_fim (Slepian-Bangs), fisher_information (closed form), error_bound,
+             error_bounds (a batch of geometries in one world)
   several emitters: MultiScenario, make_multi_scenario, estimate_multi, fisher_information_multi,
              error_bounds_multi (docs/design.md section 4a)
 
@@ -13,17 +14,26 @@ Above the physics, one concept per module: env (the multi-agent environment), ba
 PRESETS), train (rollout, losses, updates), evaluation, runio (run directories), training_run
 (one checkpointed run), cli (the dpdjax command), integrations (JaxMARL, PettingZoo). The
 design and its equations: docs/design.md.
+
+Importing dpdjax sets one XLA:CPU option before JAX starts its backend (``dpdjax.xla_options``:
+no YNNPACK reduce fusions, measured faster for every dpdjax workload; ``DPDJAX_KEEP_XLA_DEFAULTS=1``
+keeps XLA's defaults).
 """
 
-from dpdjax.crlb import (crlb, crlb_closed_form, crlb_fim, error_bound, error_bounds_multi, fisher_information,
-                         fisher_information_multi)
-from dpdjax.estimator import dpd_cost, dpd_statistic, estimate, estimate_multi, rmse
-from dpdjax.physics import MultiScenario, Scenario, World, make_multi_scenario, make_scenario, mean_signal, synthesize
+from dpdjax import xla_options as _xla_options
+
+_xla_options.apply()
+
+from dpdjax.crlb import (crlb, crlb_closed_form, crlb_fim, error_bound, error_bounds, error_bounds_multi,  # noqa: E402
+                         fisher_information, fisher_information_multi)
+from dpdjax.estimator import dpd_cost, dpd_statistic, estimate, estimate_multi, rmse  # noqa: E402
+from dpdjax.physics import (MultiScenario, Scenario, World, make_multi_scenario, make_scenario,  # noqa: E402
+                            mean_signal, synthesize)
 
 __all__ = [
     "Scenario", "World", "make_scenario", "mean_signal", "synthesize",
     "dpd_cost", "dpd_statistic", "estimate", "rmse",
-    "crlb", "crlb_fim", "crlb_closed_form", "fisher_information", "error_bound",
+    "crlb", "crlb_fim", "crlb_closed_form", "fisher_information", "error_bound", "error_bounds",
     "MultiScenario", "make_multi_scenario", "estimate_multi", "fisher_information_multi", "error_bounds_multi",
 ]
 __version__ = "0.1.0"

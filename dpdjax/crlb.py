@@ -43,8 +43,8 @@ from typing import Tuple
 import jax
 import jax.numpy as jnp
 
-from dpdjax.physics import (SPEED_OF_LIGHT, Scenario, direction, element_offsets, mean_signal,
-                            response, safe_norm, wavenumber)
+from dpdjax.physics import (SPEED_OF_LIGHT, Scenario, World, broadside_axes_xy, direction, element_offsets,
+                            mean_signal, response, safe_norm, wavenumber)
 from dpdjax.physics import MultiScenario, effective_energy, mean_signal_multi, waveform_gram
 
 Array = jax.Array
@@ -66,11 +66,23 @@ def _safe_inv2(f: Array) -> Array:
 
 def _trace_inv2(f: Array) -> Array:
     """trace(F^-1) for symmetric 2x2 F; +inf where singular, with a zero gradient there."""
-    det = f[..., 0, 0] * f[..., 1, 1] - f[..., 0, 1] * f[..., 1, 0]
-    tr = f[..., 0, 0] + f[..., 1, 1]
-    ok = det > 1e-12 * tr ** 2 if f.dtype == jnp.float64 else det > 1e-7 * tr ** 2
+    return _trace_inv2_entries(f[..., 0, 0], f[..., 1, 1], f[..., 0, 1] * f[..., 1, 0])
+
+
+def _trace_inv2_entries(f00: Array, f11: Array, f01_sq: Array) -> Array:
+    """trace(F^-1) from the entries of symmetric 2x2 F (``f01_sq`` = F01 F10); +inf where
+    singular, with a zero gradient there."""
+    det = f00 * f11 - f01_sq
+    tr = f00 + f11
+    ok = det > 1e-12 * tr ** 2 if det.dtype == jnp.float64 else det > 1e-7 * tr ** 2
     ok = ok & (tr > 0)
     return jnp.where(ok, tr / jnp.where(ok, det, 1.0), jnp.inf)
+
+
+def _bound_of_trace(t: Array) -> Array:
+    """sqrt(trace CRLB), +inf (zero gradient) where the trace is not finite."""
+    finite = jnp.isfinite(t)
+    return jnp.where(finite, jnp.sqrt(jnp.where(finite, t, 1.0)), jnp.inf)
 
 
 # ---------------------------------------------------------------------------------------
@@ -180,13 +192,17 @@ def station_fisher(station: Array, array_angle: Array, gain: Array, noise_var: A
     e_perp = jnp.stack([-e[1], e[0]])
     axis = jnp.stack([jnp.cos(array_angle), jnp.sin(array_angle)])
     sin_g = jnp.dot(axis, e_perp)
-    d = element_offsets(n_elements, carrier_hz)
-    d2 = float((d ** 2).sum())
-    kappa = wavenumber(carrier_hz)
+    bearing_coef, range_coef = _closed_form_coefficients(n_elements, carrier_hz, bandwidth2)
     eta = 2 * (jnp.real(gain) ** 2 + jnp.imag(gain) ** 2) * energy / noise_var
-    bearing = kappa ** 2 * d2 * sin_g ** 2 / r ** 2
-    rng = n_elements * bandwidth2 / SPEED_OF_LIGHT ** 2
-    return eta * (bearing * jnp.outer(e_perp, e_perp) + rng * jnp.outer(e, e))
+    bearing = bearing_coef * sin_g ** 2 / r ** 2
+    return eta * (bearing * jnp.outer(e_perp, e_perp) + range_coef * jnp.outer(e, e))
+
+
+def _closed_form_coefficients(n_elements: int, carrier_hz: float, bandwidth2: Array):
+    """(kappa^2 D2 [rad^2], M B2 / c^2 [1/m^2]): the bearing and range terms' constants of
+    :func:`station_fisher`."""
+    d = element_offsets(n_elements, carrier_hz)
+    return wavenumber(carrier_hz) ** 2 * float((d ** 2).sum()), n_elements * bandwidth2 / SPEED_OF_LIGHT ** 2
 
 
 @jax.jit
@@ -217,13 +233,52 @@ def error_bound(scenario: Scenario) -> Array:
       >>> world = World.default()
       >>> error_bound(world.scenario(jnp.array([[1500., 0.], [-750., 1300.], [-750., -1300.]])))
     """
-    t = _trace_inv2(fisher_information(scenario))
-    finite = jnp.isfinite(t)
-    return jnp.where(finite, jnp.sqrt(jnp.where(finite, t, 1.0)), jnp.inf)
+    return _bound_of_trace(_trace_inv2(fisher_information(scenario)))
+
+
+@jax.jit
+def error_bounds(world: World, stations: Array) -> Array:
+    """Error bounds of many geometries in one world: ``error_bound(world.scenario(s))`` for each
+    geometry s, computed as one batch.  stations [..., L, 2] m -> [...] m.
+
+    The same closed form and the same world fields (noise field, free-space gains, arrays
+    broadside to the map centre, the first emitter), laid out with the geometries as the minor
+    axis: every intermediate is [L, G] (the noise field [R, L, G]), so XLA's loops run over the
+    G geometries and vectorise, where ``jax.vmap`` of :func:`error_bound` leaves axes of 2, 3
+    and R minor. Two terms of the per-scenario path are not computed because the bound does not
+    use them: the gains' phase (only |b|^2 enters, ``World.gain_scale^2 / r^2``) and the
+    angles' trigonometry (the broadside axes come as vectors, ``broadside_axes_xy``). Agrees
+    with the per-scenario path to float32 rounding and has the same guards (+inf and a zero
+    gradient for a singular geometry; ranges floored at ``MIN_RANGE`` and the gains' at one
+    wavelength). ``jax.grad`` of ``error_bounds(world, s).sum()`` gives every geometry's
+    gradient [..., L, 2] in one pass. ``benchmarks/README.md`` has its timing.
+    """
+    lead = stations.shape[:-2]
+    flat = stations.reshape((-1,) + stations.shape[-2:])
+    x, y = flat[..., 0].T, flat[..., 1].T  # [L, G]
+    noise_var = 10.0 ** (world.noise_db_xy(x, y) / 10.0)
+    dx, dy = world.emitter[0] - x, world.emitter[1] - y
+    sq = dx * dx + dy * dy
+    gain2 = world.gain_scale ** 2 / jnp.maximum(sq, world.wavelength ** 2)  # |b|^2, range floored at lambda
+    positive = sq > 0
+    r = jnp.sqrt(jnp.where(positive, sq, 1.0))
+    ex, ey = jnp.where(positive, dx / r, 1.0), jnp.where(positive, dy / r, 0.0)  # as ``direction``
+    r = jnp.maximum(jnp.where(positive, r, 0.0), MIN_RANGE)
+    ax, ay = broadside_axes_xy(x, y)
+    sin_g = ay * ex - ax * ey  # axis . e_perp, e_perp = (-ey, ex)
+    energy, b2 = waveform_constants(world.waveform, world.freqs)
+    bearing_coef, range_coef = _closed_form_coefficients(world.n_elements, world.carrier_hz, b2)
+    eta = 2 * energy * gain2 / noise_var
+    bearing = eta * bearing_coef * sin_g ** 2 / (r * r)
+    ranging = eta * range_coef
+    f00 = jnp.sum(bearing * ey * ey + ranging * ex * ex, axis=0)
+    f11 = jnp.sum(bearing * ex * ex + ranging * ey * ey, axis=0)
+    f01 = jnp.sum((ranging - bearing) * ex * ey, axis=0)
+    return _bound_of_trace(_trace_inv2_entries(f00, f11, f01 * f01)).reshape(lead)
 
 
 __all__ = ["crlb", "crlb_fim", "crlb_closed_form", "fisher_information", "station_fisher",
-           "error_bound", "waveform_constants", "response_gradient", "safe_norm", "MIN_RANGE"]
+           "error_bound", "error_bounds", "waveform_constants", "response_gradient", "safe_norm", "MIN_RANGE"]
 
 
 # ---------------------------------------------------------------------------------------

@@ -272,6 +272,17 @@ def broadside_angles(stations: Array, target: Array) -> Array:
     return jnp.arctan2(y, x) + jnp.pi / 2
 
 
+def broadside_axes_xy(x: Array, y: Array) -> Tuple[Array, Array]:
+    """Unit array axes (cos, sin of :func:`broadside_angles` towards the origin) of stations at
+    coordinates ``x``, ``y`` (same shape S, m), without trigonometry: the axis is the direction
+    to the origin, (-x, -y) / r, turned by +90 degrees, i.e. (y, -x) / r; (0, 1) at the origin
+    (where :func:`broadside_angles` gives pi / 2).  -> (ax S, ay S)."""
+    sq = x * x + y * y
+    positive = sq > 0
+    r = jnp.sqrt(jnp.where(positive, sq, 1.0))
+    return jnp.where(positive, y / r, 0.0), jnp.where(positive, -x / r, 1.0)
+
+
 def response(scenario: Scenario, point: Array, trig: str = "xla") -> Array:
     """Gamma for all stations at ``point``: [L, J, M] complex (eq. 8 without the gains);
     ``trig`` as in :func:`station_response`."""
@@ -304,6 +315,11 @@ def bilinear(grid: Array, points: Array, half_extent: float) -> Array:
     """Bilinear interpolation of ``grid`` [ny, nx] (nodes on [-h, h]^2, row = y, column = x,
     ny, nx >= 2) at ``points`` [..., 2] m, clamped to the map.  -> [...]. Differentiable in
     ``points`` (piecewise linear) and in ``grid``."""
+    return bilinear_xy(grid, points[..., 0], points[..., 1], half_extent)
+
+
+def bilinear_xy(grid: Array, x: Array, y: Array, half_extent: float) -> Array:
+    """:func:`bilinear` at the points with coordinates ``x``, ``y`` (same shape S, m).  -> S."""
     ny, nx = grid.shape
     h = half_extent
 
@@ -312,9 +328,9 @@ def bilinear(grid: Array, points: Array, half_extent: float) -> Array:
         i0 = jnp.clip(jnp.floor(f), 0, n - 2).astype(jnp.int32)
         return i0, f - i0
 
-    i0, tx = coord(points[..., 0], nx)
-    j0, ty = coord(points[..., 1], ny)
-    g = grid.astype(points.dtype)
+    i0, tx = coord(x, nx)
+    j0, ty = coord(y, ny)
+    g = grid.astype(x.dtype)
     return ((1 - ty) * ((1 - tx) * g[j0, i0] + tx * g[j0, i0 + 1])
             + ty * ((1 - tx) * g[j0 + 1, i0] + tx * g[j0 + 1, i0 + 1]))
 
@@ -581,15 +597,24 @@ class World:
 
     def noise_db(self, points: Array) -> Array:
         """Noise rise over the floor, dB.  points [..., 2] m -> [...]."""
-        rel = points[..., None, :] - self.region_centres  # [..., R, 2]
-        c, s = jnp.cos(self.region_angles), jnp.sin(self.region_angles)
-        u = rel[..., 0] * c + rel[..., 1] * s
-        v = -rel[..., 0] * s + rel[..., 1] * c
-        q = (u / self.region_scales[:, 0]) ** 2 + (v / self.region_scales[:, 1]) ** 2
-        bumps = jnp.sum(self.region_db * jnp.exp(-0.5 * q), axis=-1)
+        return self.noise_db_xy(points[..., 0], points[..., 1])
+
+    def noise_db_xy(self, x: Array, y: Array) -> Array:
+        """:meth:`noise_db` at the points with coordinates ``x``, ``y`` (same shape S, m).  -> S dB.
+
+        The region axis is the leading one of the intermediates ([R, *S]), so the points' axes
+        stay minor and XLA vectorises over them (``dpdjax.crlb.error_bounds`` passes [L, G]).
+        """
+        col = lambda a: a.reshape(a.shape[:1] + (1,) * x.ndim)  # [R] -> [R, 1, ..., 1]
+        c, s = col(jnp.cos(self.region_angles)), col(jnp.sin(self.region_angles))
+        rx = x - col(self.region_centres[:, 0])
+        ry = y - col(self.region_centres[:, 1])
+        u = (rx * c + ry * s) / col(self.region_scales[:, 0])
+        v = (ry * c - rx * s) / col(self.region_scales[:, 1])
+        bumps = jnp.sum(col(self.region_db) * jnp.exp(-0.5 * (u * u + v * v)), axis=0)
         if self.noise_grid is None:
             return bumps
-        return bumps + bilinear(self.noise_grid, points, self.half_extent)
+        return bumps + bilinear_xy(self.noise_grid, x, y, self.half_extent)
 
     def noise_var(self, points: Array) -> Array:
         """Per-element noise variance sigma^2 at ``points`` [..., 2] -> [...] (floor = 1)."""
@@ -606,16 +631,19 @@ class World:
         ``ref_distance``. Distances are floored at one wavelength (far field).
         """
         r = safe_norm(stations - self.emitter, min_norm=self.wavelength)
-        amp0 = 10.0 ** (self.snr_db / 20.0) * self.ref_distance
-        amp = amp0 / r
         phase = -wavenumber(self.carrier_hz) * r
-        return amp * jnp.exp(1j * phase)
+        return self.gain_scale / r * jnp.exp(1j * phase)
+
+    @property
+    def gain_scale(self) -> Array:
+        """|b| r: the free-space gain's amplitude times the range (m), so that the SNR per
+        element per bin is ``snr_db`` at ``ref_distance`` in a clear region.  []."""
+        return 10.0 ** (self.snr_db / 20.0) * self.ref_distance
 
     def emitter_gains(self, stations: Array) -> Array:
         """Free-space gains b_lh of every station [L, 2] for every emitter, as :meth:`gains`.  [L, H] complex."""
         r = safe_norm(stations[:, None, :] - self.emitters[None], min_norm=self.wavelength)  # [L, H]
-        amp0 = 10.0 ** (self.snr_db / 20.0) * self.ref_distance
-        return amp0 / r * jnp.exp(1j * (-wavenumber(self.carrier_hz) * r))
+        return self.gain_scale / r * jnp.exp(1j * (-wavenumber(self.carrier_hz) * r))
 
     def snr_db_at(self, points: Array) -> Array:
         """SNR per element per bin at ``points`` [..., 2], dB (for plots and observations)."""

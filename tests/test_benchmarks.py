@@ -14,7 +14,7 @@ import pytest
 from benchmarks import numpy_reference as ref
 from benchmarks.run import QUICK, expected_rows
 from conftest import random_scene
-from dpdjax.crlb import crlb, error_bound
+from dpdjax.crlb import crlb, error_bound, error_bounds
 from dpdjax.env import EnvConfig, EnvState, LocationEnv
 from dpdjax.estimator import dpd_cost, estimate
 from dpdjax.physics import World, mean_signal, response, sample_statistic, synthesize
@@ -98,6 +98,18 @@ def test_numpy_closed_form_bounds_and_gradients_equal_dpdjax(x64):
     g_np = ref.error_bound_gradients(nworld, stations[2:])  # central differences (1 cm)
     err = np.linalg.norm((g[2:] - g_np).reshape(62, -1), axis=1) / np.linalg.norm(g[2:].reshape(62, -1), axis=1)
     assert np.max(err[np.isfinite(b[2:])]) <= 1e-6
+    # the direct form (no gain phase, axes as vectors, geometries minor) is the same bound, and so
+    # is dpdjax's batched error_bounds
+    b_direct = ref.error_bounds_direct(nworld, stations)
+    assert np.array_equal(np.isfinite(b_direct), ok)
+    assert np.max(np.abs(b_direct[ok] / b[ok] - 1)) <= 1e-12
+    b_batch = np.asarray(error_bounds(world, jnp.asarray(stations)))
+    assert np.array_equal(np.isfinite(b_batch), ok)
+    assert np.max(np.abs(b_batch[ok] / b_direct[ok] - 1)) <= 1e-12
+    b32 = ref.error_bounds_direct(nworld, stations, np.float32)
+    assert b32.dtype == np.float32 and np.max(np.abs(b32[ok] / b[ok] - 1)) <= 1e-4
+    g_direct = ref.error_bound_gradients(nworld, stations[2:], bounds=ref.error_bounds_direct)
+    np.testing.assert_allclose(g_direct, g_np, rtol=1e-6, atol=1e-11)  # differences of 1 cm amplify rounding
 
 
 def test_numpy_fft_newton_estimator_equals_dpdjax(x64):
@@ -186,11 +198,13 @@ def test_quick_benchmark_run_writes_the_rows(tmp_path):
         want = {"ratio": r["ratio"], "absolute": r["dpdjax"], None: None}[r["target_kind"]]
         assert r["met"] == (None if want is None else want >= r["target_value"]), r
         assert r["baseline_kind"] in ("same algorithm", "textbook", "unvectorised"), r
-    for name in ("crlb_error_bound_numpy_same", "crlb_gradient_numpy_same", "dpd_estimate_numpy_same",
-                 "env_steps_numpy_same"):
+    for name in ("crlb_error_bound_numpy_same", "crlb_gradient_numpy_same", "crlb_error_bounds_numpy_same",
+                 "crlb_gradient_batched_numpy_same", "dpd_estimate_numpy_same", "env_steps_numpy_same"):
         assert rows[name]["baseline_kind"] == "same algorithm", name
     # The same-algorithm rows compare with the dpdjax figure of the row they pair with, measured once.
     for same, base in (("crlb_error_bound_numpy_same", "crlb_error_bound"), ("crlb_gradient_numpy_same", "crlb_gradient"),
+                       ("crlb_error_bounds_numpy_same", "crlb_error_bounds"),
+                       ("crlb_gradient_batched_numpy_same", "crlb_gradient_batched"),
                        ("dpd_estimate_numpy_same", "dpd_estimate")):
         assert rows[same]["dpdjax"] == rows[base]["dpdjax"], same
     e_same = rows["env_steps_numpy_same"]["extra"]
@@ -212,6 +226,12 @@ def test_quick_benchmark_run_writes_the_rows(tmp_path):
     assert rows["crlb_gradient_numpy_same"]["extra"]["max_rel_diff_vs_numpy"] < 1e-2
     assert rows["dpd_estimate_numpy_same"]["extra"]["max_estimate_diff_same_subset_m"] < 1.0
     assert rows["crlb_gradient"]["extra"]["max_rel_diff_vs_numpy"] < 1e-2
+    assert rows["crlb_error_bounds"]["extra"]["max_rel_diff_vs_numpy"] < 1e-4
+    assert rows["crlb_error_bounds_numpy_same"]["extra"]["max_rel_diff_vs_numpy"] < 1e-4
+    assert rows["crlb_gradient_batched_numpy_same"]["extra"]["max_rel_diff_vs_numpy"] < 1e-2
+    e_batch = rows["crlb_error_bounds_numpy_same"]["extra"]
+    np.testing.assert_allclose(rows["crlb_error_bounds_numpy_same"]["baseline"],
+                               e_batch["geometries"] / e_batch["numpy_seconds"], rtol=1e-12)
     assert rows["dpd_cost"]["extra"]["max_rel_diff_vs_numpy"] < 1e-4
     assert e["max_estimate_diff_same_subset_m"] < 1.0  # equal accuracy: the same estimates
 

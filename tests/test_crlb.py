@@ -146,3 +146,53 @@ def test_vmap_over_geometries_matches_loop():
     batched = jax.jit(jax.vmap(lambda st: error_bound(world.scenario(st))))(pts)
     looped = np.array([error_bound(world.scenario(p)) for p in pts])
     np.testing.assert_allclose(batched, looped, rtol=1e-5)
+
+
+def _worlds64():
+    """Worlds that exercise every field of ``error_bounds``: the default map, a random map with a
+    random emitter, a user's noise grid, several emitters (the first one counts), free space and
+    other array sizes."""
+    grid = jax.random.uniform(jax.random.PRNGKey(5), (9, 7), jnp.float64, 0.0, 12.0)
+    return {
+        "default": World.default(),
+        "random map, random emitter": World.random(jax.random.PRNGKey(3), random_emitter=True),
+        "noise grid": World.default().replace(noise_grid=grid),
+        "two emitters": World.default(n_emitters=2),
+        "free space, M = 6": World.create(n_elements=6).empirical(),
+    }
+
+
+@pytest.mark.parametrize("n_stations", [3, 5])
+def test_error_bounds_batch_equals_the_per_scenario_path(x64, n_stations):
+    """``error_bounds(world, s)`` is ``error_bound(world.scenario(s))`` per geometry, bound and
+    gradient, to float64 rounding, with the degenerate geometries' +inf and zero gradient."""
+    from dpdjax.crlb import error_bounds
+    for name, world in _worlds64().items():
+        pts = jax.random.uniform(jax.random.PRNGKey(n_stations), (64, n_stations, 2), jnp.float64, -5e3, 5e3)
+        pts = world.project(pts)
+        # a station on the emitter (a singular geometry) and one at the map centre (axis rule's guard)
+        pts = pts.at[0, 0].set(world.emitter).at[1, 1].set(jnp.zeros(2))
+        per = lambda s: error_bound(world.scenario(s))
+        ref, got = jax.vmap(per)(pts), error_bounds(world, pts)
+        assert got.shape == (64,) and got.dtype == jnp.float64, name
+        np.testing.assert_array_equal(np.isinf(got), np.isinf(ref), err_msg=name)
+        fin = np.isfinite(np.asarray(ref))
+        assert fin.sum() >= 60, name
+        np.testing.assert_allclose(np.asarray(got)[fin], np.asarray(ref)[fin], rtol=1e-10, err_msg=name)
+        g_ref = jax.vmap(jax.grad(per))(pts)
+        g_got = jax.grad(lambda s: error_bounds(world, s).sum())(pts)
+        assert np.all(np.isfinite(g_got)), name
+        np.testing.assert_allclose(g_got, g_ref, rtol=1e-8, atol=1e-14, err_msg=name)
+        # leading axes are kept
+        assert error_bounds(world, pts.reshape(4, 16, n_stations, 2)).shape == (4, 16)
+        assert error_bounds(world, pts[2]).shape == ()
+
+
+def test_broadside_axes_are_the_angles_as_vectors(x64):
+    from dpdjax.physics import broadside_angles, broadside_axes_xy
+    pts = jnp.concatenate([jnp.zeros((1, 2)), jax.random.normal(jax.random.PRNGKey(0), (32, 2)) * 3e3])
+    angles = broadside_angles(pts, jnp.zeros(2))
+    ax, ay = broadside_axes_xy(pts[:, 0], pts[:, 1])
+    np.testing.assert_allclose(ax, jnp.cos(angles), atol=1e-12)
+    np.testing.assert_allclose(ay, jnp.sin(angles), atol=1e-12)
+    np.testing.assert_allclose(ax ** 2 + ay ** 2, 1.0, rtol=1e-12)
