@@ -30,17 +30,17 @@ import os
 import warnings
 from typing import MutableMapping
 
+# Importing JAX does not start its backend: XLA reads XLA_FLAGS when the first computation does.
+from jax._src import xla_bridge as _xla_bridge
+
 FLAG = "--xla_cpu_experimental_ynn_fusion_type"
 OPTION = FLAG + "="  # an empty list of fusion types: none goes to YNNPACK
 KEEP_ENV = "DPDJAX_KEEP_XLA_DEFAULTS"
 
 
 def _backend_started() -> bool:
-    try:
-        from jax._src import xla_bridge
-        return bool(xla_bridge.backends_are_initialized())
-    except Exception:  # a JAX without this query: assume not started (the flag then applies or not)
-        return False
+    query = getattr(_xla_bridge, "backends_are_initialized", None)  # absent: assume not started
+    return bool(query()) if query is not None else False
 
 
 def apply(environ: MutableMapping[str, str] | None = None) -> str:

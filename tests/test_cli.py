@@ -160,6 +160,7 @@ SCRIPT_FLAGS = [
     ("benchmarks.env_fast", "--n-envs", "0", []),
     ("benchmarks.env_fast", "--steps", "0", []),
     ("benchmarks.env_fast", "--rounds", "0", []),
+    ("benchmarks.xla_options", "--rounds", "0", []),
     ("benchmarks.time_to_quality", "--seeds", "-1", []),
     ("benchmarks.time_to_quality", "--eval-every", "0", []),
     ("benchmarks.time_to_quality", "--updates", "0", []),

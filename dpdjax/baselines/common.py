@@ -7,7 +7,7 @@ from typing import NamedTuple
 import jax
 
 import dpdjax.systems as systems
-from dpdjax.crlb import combine_bounds, error_bound, error_bounds_multi
+from dpdjax.crlb import combine_bounds, error_bound, error_bounds, error_bounds_multi
 from dpdjax.physics import World
 
 Array = jax.Array
@@ -45,7 +45,13 @@ def geometry_bound(world: World, stations: Array, *, system: str = "dpd", object
 
 
 def bound_of(world: World, stations: Array, objective: str = "mean") -> Array:
-    """Error bound of a geometry [..., L, 2] on ``world`` (:func:`geometry_bound`, "dpd").  -> [...] m."""
+    """Error bound of a geometry [..., L, 2] on ``world`` (:func:`geometry_bound`, "dpd").  -> [...] m.
+
+    One emitter: :func:`dpdjax.crlb.error_bounds`, the whole batch with the geometries minor (the
+    same values as :func:`geometry_bound` per geometry, faster for a population or a batch).
+    Several emitters: :func:`geometry_bound` vmapped over the geometries."""
+    if world.n_emitters == 1:
+        return error_bounds(world, stations)
     flat = stations.reshape((-1,) + stations.shape[-2:])
     b = jax.vmap(lambda st: geometry_bound(world, st, objective=objective))(flat)
     return b.reshape(stations.shape[:-2])
