@@ -3,15 +3,19 @@
     python -m benchmarks.xla_options [--rounds 2] [--out benchmarks/xla_options.json]
     python -m benchmarks.xla_options --quick --out /tmp/xla_options.json   # tiny sizes (the test)
 
-XLA reads its flags once per process, so every variant runs in a fresh subprocess of this
+The variants: ``xla_default`` (XLA's defaults, what ``import dpdjax`` keeps) and
+``dpdjax_option`` (``DPDJAX_NO_YNN_FUSIONS=1``: the option for the whole process). XLA reads
+its flags once per process, so every variant runs in a fresh subprocess of this
 module (``--worker``), and the variants alternate ``--rounds`` times (default, option, default,
 option, ...) so that a drift of the machine's speed falls on both. Each worker times, with the
 best of several calls after a warm-up:
 
 * ``error_bound_ms``: ``jax.vmap`` of ``error_bound(world.scenario(s))`` over 4096 geometries
   (L = 3, M = 4) and ``grad_ms`` its ``jax.vmap(jax.grad(...))``;
-* ``error_bounds_ms`` / ``grad_bounds_ms``: ``dpdjax.crlb.error_bounds`` over the same batch and
-  ``jax.grad`` of its sum;
+* ``error_bounds_ms`` / ``grad_bounds_ms``: ``dpdjax.crlb.error_bounds``'s plain program
+  (``error_bounds.plain``: the process's XLA flags) over the same batch and ``jax.grad`` of its
+  sum; ``error_bounds_direct_ms``: ``error_bounds`` called directly, which always compiles
+  without YNNPACK fusions (so it should read the same in both variants);
 * ``env_reference`` / ``env_fast``: random-policy env-steps/s of the paper preset's environment
   (and ``EnvConfig.fast()``) at 1024 episodes, 100 steps;
 * ``train_paper_fast`` / ``train_paper``: training env-steps/s of a chunk of 5 updates, the
@@ -37,6 +41,7 @@ DEFAULT_OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "xla_opti
 VARIANTS = ("xla_default", "dpdjax_option")
 # workload -> whether larger is better (rates) or smaller (milliseconds)
 HIGHER_IS_BETTER = {"error_bound_ms": False, "grad_ms": False, "error_bounds_ms": False, "grad_bounds_ms": False,
+                    "error_bounds_direct_ms": False,
                     "env_reference": True, "env_fast": True, "train_paper_fast": True, "train_paper": True}
 
 
@@ -45,7 +50,7 @@ def worker(quick: bool) -> dict:
     import jax
     import jax.numpy as jnp
 
-    import dpdjax  # noqa: F401  (applies the option unless the parent's environment says otherwise)
+    import dpdjax  # noqa: F401  (applies the option where the parent's environment asks for it)
     from benchmarks.env_fast import dpdjax_program
     from benchmarks.run import random_feasible_stations
     from benchmarks.train_throughput import measure
@@ -70,7 +75,8 @@ def worker(quick: bool) -> dict:
                device=str(jax.devices()[0]), geometries=G, n_envs=n_envs, steps=steps)
     out["error_bound_ms"] = best_ms(jax.jit(jax.vmap(per, in_axes=(0, None))), st, world, n=n)
     out["grad_ms"] = best_ms(jax.jit(jax.vmap(jax.grad(per), in_axes=(0, None))), st, world, n=n)
-    out["error_bounds_ms"] = best_ms(error_bounds, world, st, n=n)
+    out["error_bounds_ms"] = best_ms(error_bounds.plain, world, st, n=n)
+    out["error_bounds_direct_ms"] = best_ms(error_bounds, world, st, n=n)
     out["grad_bounds_ms"] = best_ms(jax.jit(jax.grad(lambda w, s: jnp.sum(error_bounds(w, s)), argnums=1)),
                                     world, st, n=n)
     key = jax.random.PRNGKey(0)
@@ -89,10 +95,11 @@ def run_variant(variant: str, quick: bool) -> dict:
     env = dict(os.environ)
     flags = " ".join(t for t in env.get("XLA_FLAGS", "").split() if not t.startswith("--xla_cpu_experimental_ynn"))
     env["XLA_FLAGS"] = flags
-    if variant == "xla_default":
-        env["DPDJAX_KEEP_XLA_DEFAULTS"] = "1"
+    env.pop("DPDJAX_KEEP_XLA_DEFAULTS", None)
+    if variant == "dpdjax_option":
+        env["DPDJAX_NO_YNN_FUSIONS"] = "1"
     else:
-        env.pop("DPDJAX_KEEP_XLA_DEFAULTS", None)
+        env.pop("DPDJAX_NO_YNN_FUSIONS", None)
     cmd = [sys.executable, "-m", "benchmarks.xla_options", "--worker"] + (["--quick"] if quick else [])
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True,
                           cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))

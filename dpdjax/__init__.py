@@ -15,14 +15,14 @@ PRESETS), train (rollout, losses, updates), evaluation, runio (run directories),
 (one checkpointed run), cli (the dpdjax command), integrations (JaxMARL, PettingZoo). The
 design and its equations: docs/design.md.
 
-Importing dpdjax sets one XLA:CPU option before JAX starts its backend (``dpdjax.xla_options``:
-no YNNPACK reduce fusions, measured faster for every dpdjax workload; ``DPDJAX_KEEP_XLA_DEFAULTS=1``
-keeps XLA's defaults).
+XLA's defaults stand unless asked otherwise: ``DPDJAX_NO_YNN_FUSIONS=1`` makes this import turn
+off XLA:CPU's YNNPACK fusions for the whole process (``dpdjax.xla_options``, which says where
+that is faster and where slower); ``dpdjax.crlb.error_bounds`` is compiled without them always.
 """
 
 from dpdjax import xla_options as _xla_options
 
-_xla_options.apply()
+_xla_options.apply_if_requested()
 
 from dpdjax.crlb import (crlb, crlb_closed_form, crlb_fim, error_bound, error_bounds, error_bounds_multi,  # noqa: E402
                          fisher_information, fisher_information_multi)

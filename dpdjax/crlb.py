@@ -46,6 +46,7 @@ import jax.numpy as jnp
 from dpdjax.physics import (SPEED_OF_LIGHT, Scenario, World, broadside_axes_xy, direction, element_offsets,
                             mean_signal, response, safe_norm, wavenumber)
 from dpdjax.physics import MultiScenario, effective_energy, mean_signal_multi, waveform_gram
+from dpdjax.xla_options import jit_without_ynn_fusions
 
 Array = jax.Array
 
@@ -236,7 +237,7 @@ def error_bound(scenario: Scenario) -> Array:
     return _bound_of_trace(_trace_inv2(fisher_information(scenario)))
 
 
-@jax.jit
+@jit_without_ynn_fusions
 def error_bounds(world: World, stations: Array) -> Array:
     """Error bounds of many geometries in one world: ``error_bound(world.scenario(s))`` for each
     geometry s, computed as one batch.  stations [..., L, 2] m -> [...] m.
@@ -251,7 +252,9 @@ def error_bounds(world: World, stations: Array) -> Array:
     with the per-scenario path to float32 rounding and has the same guards (+inf and a zero
     gradient for a singular geometry; ranges floored at ``MIN_RANGE`` and the gains' at one
     wavelength). ``jax.grad`` of ``error_bounds(world, s).sum()`` gives every geometry's
-    gradient [..., L, 2] in one pass. ``benchmarks/README.md`` has its timing.
+    gradient [..., L, 2] in one pass. Called directly (outside any JAX transformation) it is
+    compiled without XLA:CPU's YNNPACK fusions (``dpdjax.xla_options``: 2.9x faster here); inside
+    ``jax.jit``, ``jax.grad`` or ``jax.vmap`` it is the same program with the caller's options. ``benchmarks/README.md`` has its timing.
     """
     lead = stations.shape[:-2]
     flat = stations.reshape((-1,) + stations.shape[-2:])

@@ -1,5 +1,6 @@
-"""dpdjax's XLA:CPU option (dpdjax.xla_options): when it is set, when the user's choice stands,
-and that a process which imports dpdjax compiles its reductions without YNNPACK fusions."""
+"""dpdjax's XLA:CPU option (dpdjax.xla_options): XLA's defaults stand unless asked for, the
+process-wide option when asked for (and the user's own choice over it), and ``error_bounds``
+compiled without YNNPACK fusions when called directly, the plain program inside transformations."""
 
 import json
 import os
@@ -26,6 +27,9 @@ def test_apply_appends_the_option_once_and_respects_the_users_choice():
     assert xla_options.apply(own) == "user" and own["XLA_FLAGS"] == f"{xla_options.FLAG}=reduce"
     keep = {xla_options.KEEP_ENV: "1"}
     assert xla_options.apply(keep) == "kept" and "XLA_FLAGS" not in keep
+    assert xla_options.apply_if_requested({}) == "not requested"
+    asked = {xla_options.IMPORT_ENV: "1"}
+    assert xla_options.apply_if_requested(asked) == "set" and asked["XLA_FLAGS"] == xla_options.OPTION
 
 
 PROBE = """
@@ -34,7 +38,7 @@ import dpdjax
 from dpdjax.xla_options import in_effect
 f = jax.jit(lambda x: jnp.sum(jnp.exp(x) * 2.0, axis=0))
 text = f.lower(jnp.ones((8, 4096))).compile().as_text()
-print(json.dumps(dict(ynn="ynn" in text, in_effect=in_effect(), flags=os.environ.get("XLA_FLAGS", ""))))
+print(json.dumps(dict(ynn="ynn_fusion" in text, in_effect=in_effect(), flags=os.environ.get("XLA_FLAGS", ""))))
 """
 
 
@@ -48,18 +52,51 @@ def probe(**env_over) -> dict:
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="XLA:CPU on Linux x86 is what the option was measured on")
-def test_importing_dpdjax_compiles_reductions_without_ynnpack():
-    """The option reaches the compiler: a process that imported dpdjax (import jax first, as a
-    user would) has no YNNPACK fusion in a compiled reduction; with DPDJAX_KEEP_XLA_DEFAULTS=1
-    the process has XLA's defaults (which on this jaxlib do fuse it into YNNPACK)."""
-    mine = probe()
-    assert mine["in_effect"] and not mine["ynn"], mine
-    default = probe(**{xla_options.KEEP_ENV: "1"})
-    assert not default["in_effect"]
+def test_importing_dpdjax_keeps_xlas_defaults_unless_asked():
+    """A process that imports dpdjax (import jax first, as a user would) compiles with XLA's
+    defaults (on this jaxlib a reduction goes to a YNNPACK fusion); with DPDJAX_NO_YNN_FUSIONS=1
+    the option reaches the compiler (no YNNPACK fusion), and the user's own XLA_FLAGS stand over it."""
+    default = probe()
+    assert not default["in_effect"] and xla_options.FLAG not in default["flags"], default
     if not default["ynn"]:
         pytest.skip("this jaxlib's XLA:CPU does not use YNNPACK fusions by default: the option has nothing to do")
-    user = probe(XLA_FLAGS=f"{xla_options.FLAG}=reduce")
+    asked = probe(**{xla_options.IMPORT_ENV: "1"})
+    assert asked["in_effect"] and not asked["ynn"], asked
+    user = probe(**{xla_options.IMPORT_ENV: "1", "XLA_FLAGS": f"{xla_options.FLAG}=reduce"})
     assert user["ynn"] and user["flags"] == f"{xla_options.FLAG}=reduce"
+
+
+def test_error_bounds_is_compiled_without_ynnpack_at_top_level_and_plain_inside_transformations():
+    """``error_bounds`` called directly runs the program compiled with NO_YNN_FUSIONS (no YNNPACK
+    fusion in its HLO, where the plain program of this jaxlib has one at this size); inside
+    jit, grad and vmap it is the plain program (JAX refuses compiler options on a nested jit);
+    every route gives the same bounds to float32 rounding."""
+    import jax
+    import jax.numpy as jnp
+
+    from dpdjax.crlb import error_bounds
+    from dpdjax.physics import World
+
+    world = World.create(n_elements=4)
+    st = jax.random.uniform(jax.random.PRNGKey(0), (4096, 3, 2), minval=-3000.0, maxval=3000.0)
+    tuned = error_bounds.tuned.lower(world, st).compile().as_text()
+    plain = error_bounds.plain.lower(world, st).compile().as_text()
+    assert "ynn_fusion" not in tuned
+    # the pinned jaxlib fuses this program into YNNPACK by default (a newer one that does not
+    # would make the option moot: this line then says so)
+    assert "ynn_fusion" in plain
+    direct = error_bounds(world, st)
+    plain_bounds = error_bounds.plain(world, st)
+    # another summation order: float32 rounding, up to ~4e-5 relative in the near-collinear
+    # geometries of this uniform draw (the determinant's cancellation)
+    assert jnp.allclose(direct, plain_bounds, rtol=1e-4, atol=0.0)
+    inside_jit = jax.jit(lambda s: error_bounds(world, s))(st)
+    inside_vmap = jax.vmap(lambda s: error_bounds(world, s))(st.reshape(64, 64, 3, 2)).reshape(-1)
+    grad_direct = jax.grad(lambda s: error_bounds(world, s).sum())(st)
+    grad_jit = jax.jit(jax.grad(lambda s: error_bounds(world, s).sum()))(st)
+    for other in (inside_jit, inside_vmap):
+        assert jnp.allclose(direct, other, rtol=1e-4, atol=0.0)
+    assert jnp.allclose(grad_direct, grad_jit, rtol=1e-4, atol=1e-6)
 
 
 def test_benchmark_summary_takes_each_variants_best_and_orients_the_ratio():
