@@ -289,15 +289,18 @@ def bench_crlb_batched(sizes: Sizes, world, nworld, st, st_np, b_np, t_np) -> Li
     float64; its float32 time is recorded too)."""
     G, n_np = sizes.crlb_geometries, sizes.crlb_numpy
     log(f"crlb: error_bounds (geometries minor), {G} geometries")
-    fn = jax.jit(error_bounds)
-    compile_s, t_b, b_b = jax_time(fn, world, st, repeats=max(20, sizes.repeats))
+    # called directly, as a user calls it: the program compiled without YNNPACK fusions
+    # (dpdjax.xla_options); error_bounds.plain, XLA's default program, is timed beside it
+    compile_s, t_b, b_b = jax_time(error_bounds, world, st, repeats=max(20, sizes.repeats))
+    _, t_plain, _ = jax_time(error_bounds.plain, world, st, repeats=max(20, sizes.repeats))
     err = float(np.max(np.abs(np.asarray(b_b[:n_np]) - b_np) / b_np))
     rows = [row("crlb_error_bounds", group="crlb",
-                what="dpdjax.crlb.error_bounds (closed form, the batch with geometries minor), jit, f32",
+                what="dpdjax.crlb.error_bounds (closed form, the batch with geometries minor), called directly, f32",
                 dpdjax=G / t_b, baseline=1.0 / t_np, units="geometries/s",
                 baseline_what=f"NumPy eq. 15 loop, explicit P_perp, f64 ({n_np} geometries)",
                 baseline_kind="textbook", target="(report ratio)",
-                extra=dict(geometries=G, compile_s=compile_s, seconds=t_b, max_rel_diff_vs_numpy=err))]
+                extra=dict(geometries=G, compile_s=compile_s, seconds=t_b, plain_program_seconds=t_plain,
+                           max_rel_diff_vs_numpy=err))]
     log("crlb: the same batch in NumPy (error_bounds_direct), f64 and f32")
     reps = max(20, sizes.repeats)
     t_same, cpu_same = best_of(ref.error_bounds_direct, nworld, st_np, repeats=reps)
@@ -305,13 +308,14 @@ def bench_crlb_batched(sizes: Sizes, world, nworld, st, st_np, b_np, t_np) -> Li
     b_same = ref.error_bounds_direct(nworld, st_np)
     err_same = float(np.max(np.abs(np.asarray(b_b) - b_same) / b_same))
     rows.append(row("crlb_error_bounds_numpy_same", group="crlb",
-                    what="dpdjax.crlb.error_bounds, jit, f32 (the crlb_error_bounds figure)",
+                    what="dpdjax.crlb.error_bounds, called directly, f32 (the crlb_error_bounds figure)",
                     dpdjax=G / t_b, baseline=G / t_same, units="geometries/s",
                     baseline_what=f"NumPy error_bounds_direct (the same terms, geometries minor, in-place), one call "
                                   f"over the {G} geometries, f64",
                     baseline_kind="same algorithm", target=">= 5x", target_kind="ratio", target_value=5.0,
                     extra=dict(geometries=G, seconds=t_b, numpy_seconds=t_same, numpy_cpu_seconds=cpu_same,
                                numpy_f32_seconds=t_same32, ratio_vs_numpy_f32=t_same32 / t_b,
+                               plain_program_seconds=t_plain, ratio_of_plain_program=t_same / t_plain,
                                max_rel_diff_vs_numpy=err_same)))
 
     log(f"crlb: gradient of error_bounds, {G} geometries")
