@@ -253,8 +253,9 @@ def error_bounds(world: World, stations: Array) -> Array:
     gradient for a singular geometry; ranges floored at ``MIN_RANGE`` and the gains' at one
     wavelength). ``jax.grad`` of ``error_bounds(world, s).sum()`` gives every geometry's
     gradient [..., L, 2] in one pass. Called directly (outside any JAX transformation) it is
-    compiled without XLA:CPU's YNNPACK fusions (``dpdjax.xla_options``: 2.9x faster here); inside
-    ``jax.jit``, ``jax.grad`` or ``jax.vmap`` it is the same program with the caller's options. ``benchmarks/README.md`` has its timing.
+    compiled without XLA:CPU's YNNPACK fusions (``dpdjax.xla_options``: ~2x faster here); inside
+    ``jax.jit``, ``jax.grad`` or ``jax.vmap`` it is the same program with the caller's options.
+    ``benchmarks/README.md`` has its timing.
     """
     lead = stations.shape[:-2]
     flat = stations.reshape((-1,) + stations.shape[-2:])

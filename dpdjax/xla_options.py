@@ -8,18 +8,19 @@ measures every workload both ways in fresh processes, alternating; ``benchmarks/
 the figures and the machine):
 
 * the batched closed-form bound :func:`dpdjax.crlb.error_bounds` (small reductions over
-  stations and regions next to long elementwise chains) ran 2.9x faster without them on
-  2026-12-20 (about 4x on an earlier day), and ``jax.vmap`` of ``error_bound`` 4.6x;
-* the gradients of those bounds, the fast environment step and the training updates ran
-  0.6-0.9x as fast on 2026-12-20, while an earlier day's measurement had put the training
-  updates 1.1-1.4x faster without them.
+  stations and regions next to long elementwise chains) ran 2.4-2.9x faster without them on
+  2026-12-20 (about 4x on an earlier day), and ``jax.vmap`` of ``error_bound`` 3.8-4.6x;
+* on the same day the gradients of those bounds ran 0.61-0.90x as fast without them, the fast
+  environment step 0.81-0.88x and the ``paper_fast`` training update 0.92-0.96x; the ``paper``
+  update 0.89x in one run and 1.20x in the other (an earlier day's measurement had put the
+  training updates 1.1-1.4x faster).
 
 So dpdjax does not change XLA's defaults for a whole process. It compiles the one program that
 gains on every measurement, :func:`dpdjax.crlb.error_bounds`, with :data:`NO_YNN_FUSIONS` as a
 per-program compiler option when it is called directly (:func:`jit_without_ynn_fusions`; JAX
 accepts compiler options on top-level programs only, so inside another ``jax.jit``,
-``jax.grad`` or ``jax.vmap`` it is the plain program, compiled with the caller's options). A user who wants
-the option everywhere calls :func:`apply` before the first JAX computation (or sets
+``jax.grad`` or ``jax.vmap`` it is the plain program, compiled with the caller's options). A
+user who wants the option everywhere calls :func:`apply` before the first JAX computation (or sets
 ``XLA_FLAGS`` to :data:`OPTION`; ``DPDJAX_NO_YNN_FUSIONS=1`` makes ``import dpdjax`` call it).
 The option changes how XLA:CPU schedules reductions, so results can differ from XLA's defaults
 in the last bits of float32 (another summation order), never more; other backends ignore it.
@@ -29,9 +30,9 @@ option at compile time, which ``tests/test_xla_options.py`` would show at once.
 
 from __future__ import annotations
 
+import functools
 import os
 import warnings
-import functools
 from typing import Callable, Dict, MutableMapping
 
 import jax
