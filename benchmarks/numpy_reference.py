@@ -366,53 +366,89 @@ def error_bounds_closed_form(world: NpWorld, stations: np.ndarray) -> np.ndarray
 
 
 def error_bounds_direct(world: NpWorld, stations: np.ndarray, dtype=np.float64) -> np.ndarray:
-    """:func:`error_bounds_closed_form` without the terms the bound does not use, as
-    ``dpdjax.crlb.error_bounds`` computes it: |b|^2 from the range (no gain phase), the broadside
-    axes as vectors (no arctan2, cos, sin), the region axis leading and the geometries minor
-    ([L, G] arrays), in-place updates where they save a temporary.  stations [G, L, 2] m -> [G] m.
-    ``dtype``: float64 (the baseline) or float32."""
+    """:func:`error_bounds_closed_form` with the arithmetic of ``dpdjax.crlb.error_bounds``: the
+    noise field's bumps as quadratic forms in (x - c_r, y - c_r) (no division per point), the
+    per-station terms as rational functions of the coordinates (no square root, no gain phase,
+    no angle trigonometry), the same guards; laid out as NumPy runs best, the stations and
+    geometries as [L, G] arrays (the regions' intermediate [R, L, G]), in-place updates where
+    they save a temporary.  stations [G, L, 2] m -> [G] m. ``dtype``: float64 (the baseline) or
+    float32."""
     st = np.asarray(stations, dtype)
     x, y = np.ascontiguousarray(st[..., 0].T), np.ascontiguousarray(st[..., 1].T)  # [L, G]
     col = lambda a: np.asarray(a, dtype).reshape((-1, 1, 1))
-    c, s = col(np.cos(world.region_angles)), col(np.sin(world.region_angles))
+    c, s = np.cos(world.region_angles), np.sin(world.region_angles)
+    i1, i2 = 1.0 / world.region_scales[:, 0] ** 2, 1.0 / world.region_scales[:, 1] ** 2
+    qa, qb, qc = col(-0.5 * (c * c * i1 + s * s * i2)), col(-(c * s * (i1 - i2))), col(-0.5 * (s * s * i1 + c * c * i2))
     rx, ry = x - col(world.region_centres[:, 0]), y - col(world.region_centres[:, 1])  # [R, L, G]
-    u = (rx * c + ry * s) / col(world.region_scales[:, 0])
-    v = (ry * c - rx * s) / col(world.region_scales[:, 1])
-    u *= u
-    v *= v
-    u += v
-    u *= -0.5
-    np.exp(u, out=u)
-    u *= col(world.region_db)
-    inv_noise_var = np.exp(u.sum(0) * float(-np.log(10.0) / 10.0))  # 1 / sigma^2, [L, G]
+    e = qa * rx
+    e += qb * ry
+    e *= rx
+    ry *= ry
+    ry *= qc
+    e += ry
+    np.exp(e, out=e)
+    e *= col(world.region_db)
+    inv_noise_var = np.exp(e.sum(0) * float(-np.log(10.0) / 10.0))  # 1 / sigma^2, [L, G]
     dx, dy = float(world.emitter[0]) - x, float(world.emitter[1]) - y  # Python floats keep ``dtype``
     sq = dx * dx + dy * dy
+    on = sq > 0
+    dx, dy = np.where(on, dx, 1.0), np.where(on, dy, 0.0)
+    inv_sq = np.where(on, sq, 1.0)
+    np.divide(1.0, inv_sq, out=inv_sq)
     lam = SPEED_OF_LIGHT / world.carrier_hz
-    gain2 = float(10.0 ** (world.snr_db / 20.0) * world.ref_distance) ** 2 / np.maximum(sq, lam ** 2)
-    pos = sq > 0
-    r = np.sqrt(np.where(pos, sq, 1.0))
-    ex, ey = np.where(pos, dx / r, 1.0), np.where(pos, dy / r, 0.0)
-    r = np.maximum(np.where(pos, r, 0.0), MIN_RANGE)
-    q2 = x * x + y * y  # the axis: direction to the centre turned by +90 degrees, (y, -x) / |p|
-    qp = q2 > 0
-    q = np.sqrt(np.where(qp, q2, 1.0))
-    ax, ay = np.where(qp, y / q, 0.0), np.where(qp, -x / q, 1.0)
-    sin_g = ay * ex - ax * ey
+    inv_gain_range = np.where(on, np.minimum(inv_sq, 1.0 / lam ** 2), 1.0 / lam ** 2)
+    inv_bearing_range = np.where(on, np.minimum(inv_sq, 1.0 / MIN_RANGE ** 2), 1.0 / MIN_RANGE ** 2)
+    p2 = x * x + y * y
+    off = p2 > 0
+    px, py, p2 = np.where(off, x, -1.0), np.where(off, y, 0.0), np.where(off, p2, 1.0)
+    pd = px * dx
+    pd += py * dy
+    sin2 = pd / p2
+    pd *= inv_sq
+    sin2 *= pd
     energy, b2 = (float(v) for v in waveform_constants(world.waveform, world.freqs))
     d = element_offsets(world.n_elements, world.carrier_hz)
     kappa = 2 * np.pi * world.carrier_hz / SPEED_OF_LIGHT
-    eta = gain2 * inv_noise_var
-    eta *= 2 * energy
-    bearing = eta * float(kappa ** 2 * np.sum(d ** 2)) * (sin_g * sin_g) / (r * r)
-    rng = eta * (world.n_elements * b2 / SPEED_OF_LIGHT ** 2)
-    exx, eyy, exy = ex * ex, ey * ey, ex * ey
-    f00 = (bearing * eyy + rng * exx).sum(0)
-    f11 = (bearing * exx + rng * eyy).sum(0)
-    f01 = ((rng - bearing) * exy).sum(0)
+    scale = 2 * energy * float(10.0 ** (world.snr_db / 20.0) * world.ref_distance) ** 2
+    ranging = inv_noise_var  # becomes eta / q_d
+    ranging *= inv_gain_range
+    ranging *= inv_sq
+    ranging *= scale
+    bearing = sin2
+    bearing *= inv_bearing_range
+    bearing *= ranging
+    bearing *= float(kappa ** 2 * np.sum(d ** 2))
+    ranging *= world.n_elements * b2 / SPEED_OF_LIGHT ** 2
+    xx, yy, xy = dx * dx, dy * dy, dx * dy
+    f00 = (bearing * yy + ranging * xx).sum(0)
+    f11 = (bearing * xx + ranging * yy).sum(0)
+    f01 = ((ranging - bearing) * xy).sum(0)
     det = f00 * f11 - f01 * f01
     tr = f00 + f11
     ok = (det > 1e-12 * tr ** 2) & (tr > 0)
     return np.where(ok, np.sqrt(np.where(ok, tr / np.where(ok, det, 1.0), 1.0)), np.inf)
+
+
+def heap_temporaries(threshold_bytes: int = 1 << 28) -> bool:
+    """Keep NumPy's temporaries on the heap (glibc ``mallopt``: mmap and trim thresholds raised
+    to ``threshold_bytes``), so that an array of a few hundred kB is not mapped fresh, and
+    page-faulted, on every operation. What glibc does by default depends on the process's
+    allocation history (its mmap threshold adapts), and on this machine the same NumPy call
+    over 4096 geometries took ~2.0 ms in one process and ~0.8 ms in another; the benchmarks
+    call this first so that NumPy is timed at its best. Returns whether the call took effect
+    (False off glibc)."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's mallopt parameters
+        return bool(libc.mallopt(m_mmap_threshold, threshold_bytes)) and bool(libc.mallopt(m_trim_threshold, threshold_bytes))
+    except (OSError, AttributeError):
+        return False
 
 
 def error_bound_gradients(world: NpWorld, stations: np.ndarray, step: float = 0.01,

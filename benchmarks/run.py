@@ -134,6 +134,22 @@ def expected_rows(sizes: Sizes, groups=GROUPS) -> List[str]:
 # ---------------------------------------------------------------------------------------
 # TIMING
 # ---------------------------------------------------------------------------------------
+INTERLEAVED_ROUNDS = 5  # rounds of interleaved_best for the rows whose two sides share the machine's state
+
+
+def interleaved_best(fns: Dict[str, tuple], *, rounds: int, repeats: int) -> Dict[str, tuple]:
+    """Best (wall, CPU) seconds of each ``name -> (fn, args)`` over ``rounds`` rounds that take
+    the functions in turn, ``repeats`` calls each (:func:`dpdjax.timing.best_of`): a drift of the
+    machine's speed, which on this VM moves a microsecond-scale call by tens of percent within a
+    minute, then falls on every side of a ratio."""
+    best = {k: (float("inf"), float("inf")) for k in fns}
+    for _ in range(rounds):
+        for k, (fn, args) in fns.items():
+            w, c = best_of(fn, *args, repeats=repeats)
+            best[k] = (min(best[k][0], w), min(best[k][1], c))
+    return best
+
+
 def jax_time(fn, *args, repeats: int) -> tuple:
     """(compile-and-first-call seconds, best wall seconds of ``repeats`` calls after a warm-up
     (:func:`dpdjax.timing.best_of`), the first call's output) of a jitted ``fn``."""
@@ -283,39 +299,37 @@ def bench_crlb(sizes: Sizes) -> Dict:
 
 
 def bench_crlb_batched(sizes: Sizes, world, nworld, st, st_np, b_np, t_np) -> List[Dict]:
-    """The rows of ``dpdjax.crlb.error_bounds`` (the batch laid out with the geometries minor)
+    """The rows of ``dpdjax.crlb.error_bounds`` (one batch, the sums written out)
     and its gradient, against the textbook eq. 15 loop (``b_np``, ``t_np`` of :func:`bench_crlb`)
     and against the same algorithm written well in NumPy (``numpy_reference.error_bounds_direct``,
     float64; its float32 time is recorded too)."""
     G, n_np = sizes.crlb_geometries, sizes.crlb_numpy
-    log(f"crlb: error_bounds (geometries minor), {G} geometries")
-    # called directly, as a user calls it: the program compiled without YNNPACK fusions
-    # (dpdjax.xla_options); error_bounds.plain, XLA's default program, is timed beside it
+    log(f"crlb: error_bounds (one batch), {G} geometries")
     compile_s, t_b, b_b = jax_time(error_bounds, world, st, repeats=max(20, sizes.repeats))
-    _, t_plain, _ = jax_time(error_bounds.plain, world, st, repeats=max(20, sizes.repeats))
+    log("crlb: the same batch in NumPy (error_bounds_direct), f64 and f32, rounds interleaved with error_bounds")
+    reps = max(20, sizes.repeats)
+    best = interleaved_best({"jax": (error_bounds, (world, st)), "f64": (ref.error_bounds_direct, (nworld, st_np)),
+                             "f32": (ref.error_bounds_direct, (nworld, st_np, np.float32))},
+                            rounds=INTERLEAVED_ROUNDS, repeats=reps)
+    t_b, (t_same, cpu_same), (t_same32, _) = min(t_b, best["jax"][0]), best["f64"], best["f32"]
     err = float(np.max(np.abs(np.asarray(b_b[:n_np]) - b_np) / b_np))
     rows = [row("crlb_error_bounds", group="crlb",
-                what="dpdjax.crlb.error_bounds (closed form, the batch with geometries minor), called directly, f32",
+                what="dpdjax.crlb.error_bounds (closed form, one batch, the sums over stations and regions written out), f32",
                 dpdjax=G / t_b, baseline=1.0 / t_np, units="geometries/s",
                 baseline_what=f"NumPy eq. 15 loop, explicit P_perp, f64 ({n_np} geometries)",
                 baseline_kind="textbook", target="(report ratio)",
-                extra=dict(geometries=G, compile_s=compile_s, seconds=t_b, plain_program_seconds=t_plain,
-                           max_rel_diff_vs_numpy=err))]
-    log("crlb: the same batch in NumPy (error_bounds_direct), f64 and f32")
-    reps = max(20, sizes.repeats)
-    t_same, cpu_same = best_of(ref.error_bounds_direct, nworld, st_np, repeats=reps)
-    t_same32, _ = best_of(ref.error_bounds_direct, nworld, st_np, np.float32, repeats=reps)
+                extra=dict(geometries=G, compile_s=compile_s, seconds=t_b, max_rel_diff_vs_numpy=err))]
     b_same = ref.error_bounds_direct(nworld, st_np)
     err_same = float(np.max(np.abs(np.asarray(b_b) - b_same) / b_same))
     rows.append(row("crlb_error_bounds_numpy_same", group="crlb",
-                    what="dpdjax.crlb.error_bounds, called directly, f32 (the crlb_error_bounds figure)",
+                    what="dpdjax.crlb.error_bounds, f32 (the crlb_error_bounds figure)",
                     dpdjax=G / t_b, baseline=G / t_same, units="geometries/s",
-                    baseline_what=f"NumPy error_bounds_direct (the same terms, geometries minor, in-place), one call "
-                                  f"over the {G} geometries, f64",
+                    baseline_what=f"NumPy error_bounds_direct (the same arithmetic, [L, G] arrays, in-place), one call "
+                                  f"over the {G} geometries, f64; timed in {INTERLEAVED_ROUNDS} rounds interleaved "
+                                  f"with error_bounds",
                     baseline_kind="same algorithm", target=">= 5x", target_kind="ratio", target_value=5.0,
                     extra=dict(geometries=G, seconds=t_b, numpy_seconds=t_same, numpy_cpu_seconds=cpu_same,
                                numpy_f32_seconds=t_same32, ratio_vs_numpy_f32=t_same32 / t_b,
-                               plain_program_seconds=t_plain, ratio_of_plain_program=t_same / t_plain,
                                max_rel_diff_vs_numpy=err_same)))
 
     log(f"crlb: gradient of error_bounds, {G} geometries")
@@ -826,7 +840,8 @@ def main(argv=None) -> int:
     sizes = QUICK if a.quick else FULL
     groups = tuple(g for g in GROUPS if g in a.only) if a.only else GROUPS
     t_start = time.perf_counter()
-    result = dict(machine=machine_info(), quick=a.quick, groups=list(groups), sizes=dataclasses.asdict(sizes),
+    heap = ref.heap_temporaries()  # NumPy timed at its best (numpy_reference.heap_temporaries)
+    result = dict(machine=dict(machine_info(), numpy_temporaries_on_heap=heap), quick=a.quick, groups=list(groups), sizes=dataclasses.asdict(sizes),
                   rows=[], tables={})
     bench = dict(crlb=bench_crlb, dpd=bench_dpd, env=bench_env, train=bench_train)
     for g in groups:

@@ -12,10 +12,10 @@ best of several calls after a warm-up:
 
 * ``error_bound_ms``: ``jax.vmap`` of ``error_bound(world.scenario(s))`` over 4096 geometries
   (L = 3, M = 4) and ``grad_ms`` its ``jax.vmap(jax.grad(...))``;
-* ``error_bounds_ms`` / ``grad_bounds_ms``: ``dpdjax.crlb.error_bounds``'s plain program
-  (``error_bounds.plain``: the process's XLA flags) over the same batch and ``jax.grad`` of its
-  sum; ``error_bounds_direct_ms``: ``error_bounds`` called directly, which always compiles
-  without YNNPACK fusions (so it should read the same in both variants);
+* ``error_bounds_ms`` / ``grad_bounds_ms``: ``dpdjax.crlb.error_bounds`` over the same batch
+  and ``jax.grad`` of its sum (the JSON files of 2026-12-20 were measured with the former
+  ``error_bounds``, written with reductions, and carry a row ``error_bounds_direct_ms`` for its
+  program compiled with the option per program; neither exists any more);
 * ``env_reference`` / ``env_fast``: random-policy env-steps/s of the paper preset's environment
   (and ``EnvConfig.fast()``) at 1024 episodes, 100 steps;
 * ``train_paper_fast`` / ``train_paper``: training env-steps/s of a chunk of 5 updates, the
@@ -41,7 +41,6 @@ DEFAULT_OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "xla_opti
 VARIANTS = ("xla_default", "dpdjax_option")
 # workload -> whether larger is better (rates) or smaller (milliseconds)
 HIGHER_IS_BETTER = {"error_bound_ms": False, "grad_ms": False, "error_bounds_ms": False, "grad_bounds_ms": False,
-                    "error_bounds_direct_ms": False,
                     "env_reference": True, "env_fast": True, "train_paper_fast": True, "train_paper": True}
 
 
@@ -75,8 +74,7 @@ def worker(quick: bool) -> dict:
                device=str(jax.devices()[0]), geometries=G, n_envs=n_envs, steps=steps)
     out["error_bound_ms"] = best_ms(jax.jit(jax.vmap(per, in_axes=(0, None))), st, world, n=n)
     out["grad_ms"] = best_ms(jax.jit(jax.vmap(jax.grad(per), in_axes=(0, None))), st, world, n=n)
-    out["error_bounds_ms"] = best_ms(error_bounds.plain, world, st, n=n)
-    out["error_bounds_direct_ms"] = best_ms(error_bounds, world, st, n=n)
+    out["error_bounds_ms"] = best_ms(error_bounds, world, st, n=n)
     out["grad_bounds_ms"] = best_ms(jax.jit(jax.grad(lambda w, s: jnp.sum(error_bounds(w, s)), argnums=1)),
                                     world, st, n=n)
     key = jax.random.PRNGKey(0)

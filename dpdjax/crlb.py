@@ -38,15 +38,16 @@ per-emitter bounds (:func:`error_bounds_multi`).
 
 from __future__ import annotations
 
+import math
 from typing import Tuple
 
 import jax
 import jax.numpy as jnp
 
-from dpdjax.physics import (SPEED_OF_LIGHT, Scenario, World, broadside_axes_xy, direction, element_offsets,
+from dpdjax.physics import (SPEED_OF_LIGHT, Scenario, World, direction, element_offsets,
                             mean_signal, response, safe_norm, wavenumber)
 from dpdjax.physics import MultiScenario, effective_energy, mean_signal_multi, waveform_gram
-from dpdjax.xla_options import jit_without_ynn_fusions
+from dpdjax.xla_options import WIDE_VECTORS, jit_with_options
 
 Array = jax.Array
 
@@ -237,48 +238,78 @@ def error_bound(scenario: Scenario) -> Array:
     return _bound_of_trace(_trace_inv2(fisher_information(scenario)))
 
 
-@jit_without_ynn_fusions
+@jit_with_options(WIDE_VECTORS)
 def error_bounds(world: World, stations: Array) -> Array:
     """Error bounds of many geometries in one world: ``error_bound(world.scenario(s))`` for each
     geometry s, computed as one batch.  stations [..., L, 2] m -> [...] m.
 
     The same closed form and the same world fields (noise field, free-space gains, arrays
-    broadside to the map centre, the first emitter), laid out with the geometries as the minor
-    axis: every intermediate is [L, G] (the noise field [R, L, G]), so XLA's loops run over the
-    G geometries and vectorise, where ``jax.vmap`` of :func:`error_bound` leaves axes of 2, 3
-    and R minor. Two terms of the per-scenario path are not computed because the bound does not
-    use them: the gains' phase (only |b|^2 enters, ``World.gain_scale^2 / r^2``) and the
-    angles' trigonometry (the broadside axes come as vectors, ``broadside_axes_xy``). Agrees
-    with the per-scenario path to float32 rounding and has the same guards (+inf and a zero
-    gradient for a singular geometry; ranges floored at ``MIN_RANGE`` and the gains' at one
-    wavelength). ``jax.grad`` of ``error_bounds(world, s).sum()`` gives every geometry's
-    gradient [..., L, 2] in one pass. Called directly (outside any JAX transformation) it is
-    compiled without XLA:CPU's YNNPACK fusions (``dpdjax.xla_options``: ~2x faster here); inside
-    ``jax.jit``, ``jax.grad`` or ``jax.vmap`` it is the same program with the caller's options.
-    ``benchmarks/README.md`` has its timing.
+    broadside to the map centre, the first emitter), with the per-station terms written as
+    rational functions of the coordinates (:func:`_station_terms`: no square root, two divisions
+    a station) and the sum over stations written out, so every intermediate is a [G] vector
+    over the geometries and XLA compiles the batch into a few elementwise loops that vectorise
+    over G (``jax.vmap`` of :func:`error_bound` leaves axes of 2, 3 and R minor). Two terms of
+    the per-scenario path are not computed because the bound does not use them: the gains'
+    phase (only |b|^2 enters, ``World.gain_scale^2 / r^2``) and the angles' trigonometry.
+    Agrees with the per-scenario path to float32 rounding and has the same guards (+inf and a
+    zero gradient for a singular geometry; the bearing term's range floored at ``MIN_RANGE``,
+    the gains' at one wavelength; a station on the emitter looks along +x, one at the map
+    centre has the axis (0, 1)). ``jax.grad`` of ``error_bounds(world, s).sum()`` gives every
+    geometry's gradient [..., L, 2] in one pass. Called directly (outside any JAX transformation)
+    it is compiled with 512-bit vectors preferred (``dpdjax.xla_options.WIDE_VECTORS``: ~1.45x
+    faster on an AVX-512 machine); inside ``jax.jit``, ``jax.grad`` or ``jax.vmap`` it is the same
+    program with the caller's options. ``benchmarks/README.md`` has its timing against the same
+    arithmetic in NumPy.
     """
     lead = stations.shape[:-2]
     flat = stations.reshape((-1,) + stations.shape[-2:])
-    x, y = flat[..., 0].T, flat[..., 1].T  # [L, G]
-    noise_var = 10.0 ** (world.noise_db_xy(x, y) / 10.0)
-    dx, dy = world.emitter[0] - x, world.emitter[1] - y
-    sq = dx * dx + dy * dy
-    gain2 = world.gain_scale ** 2 / jnp.maximum(sq, world.wavelength ** 2)  # |b|^2, range floored at lambda
-    positive = sq > 0
-    r = jnp.sqrt(jnp.where(positive, sq, 1.0))
-    ex, ey = jnp.where(positive, dx / r, 1.0), jnp.where(positive, dy / r, 0.0)  # as ``direction``
-    r = jnp.maximum(jnp.where(positive, r, 0.0), MIN_RANGE)
-    ax, ay = broadside_axes_xy(x, y)
-    sin_g = ay * ex - ax * ey  # axis . e_perp, e_perp = (-ey, ex)
     energy, b2 = waveform_constants(world.waveform, world.freqs)
     bearing_coef, range_coef = _closed_form_coefficients(world.n_elements, world.carrier_hz, b2)
-    eta = 2 * energy * gain2 / noise_var
-    bearing = eta * bearing_coef * sin_g ** 2 / (r * r)
-    ranging = eta * range_coef
-    f00 = jnp.sum(bearing * ey * ey + ranging * ex * ex, axis=0)
-    f11 = jnp.sum(bearing * ex * ex + ranging * ey * ey, axis=0)
-    f01 = jnp.sum((ranging - bearing) * ex * ey, axis=0)
+    scale = 2 * energy * world.gain_scale ** 2  # eta r^2 sigma^2: eta = scale / (r^2 sigma^2)
+    f00 = f11 = f01 = 0.0
+    for l in range(flat.shape[-2]):
+        a, b, c = _station_terms(world, flat[:, l, 0], flat[:, l, 1], scale, bearing_coef, range_coef)
+        f00, f11, f01 = f00 + a, f11 + b, f01 + c
     return _bound_of_trace(_trace_inv2_entries(f00, f11, f01 * f01)).reshape(lead)
+
+
+LN10_OVER_10 = math.log(10.0) / 10.0  # 10^(x / 10) = exp(x ln(10) / 10)
+
+
+def _station_terms(world: World, x: Array, y: Array, scale: Array, bearing_coef: Array,
+                   range_coef: Array) -> Tuple[Array, Array, Array]:
+    """One station's entries (F00, F11, F01) of :func:`station_fisher`, for stations at ``x``,
+    ``y`` (same shape S, m) in ``world``.  -> three S arrays, 1/m^2.
+
+    With d = emitter - p (squared range q_d = |d|^2) and the broadside axis (y, -x) / |p|
+    (:func:`dpdjax.physics.broadside_axes_xy`), sin(gamma) = -(p . d) / (|p| |d|), so
+
+        eta e e^T = 2 S |b|^2 / sigma^2 d d^T / q_d,    |b|^2 = gain_scale^2 / max(q_d, lambda^2),
+        bearing term = eta kappa^2 D2 (p . d)^2 / (|p|^2 q_d max(q_d, MIN_RANGE^2)) e_perp e_perp^T,
+
+    rational in the coordinates (two divisions: 1 / q_d and (p . d) / |p|^2). At d = 0 the
+    direction is +x (d -> (1, 0), q_d -> 1, as :func:`dpdjax.physics.direction`), |b|^2 is
+    ``gain_scale^2 / lambda^2`` and the range of the bearing term ``MIN_RANGE``; at p = 0 the
+    axis is (0, 1) (p -> (-1, 0), |p|^2 -> 1).
+    """
+    inv_noise_var = jnp.exp(world.noise_db_xy(x, y) * -LN10_OVER_10)
+    dx, dy = world.emitter[0] - x, world.emitter[1] - y
+    sq = dx * dx + dy * dy
+    on = sq > 0
+    dx, dy = jnp.where(on, dx, 1.0), jnp.where(on, dy, 0.0)
+    # every denominator is ~ a squared range, so the gradient's denominator^-2 stays in float32's range
+    inv_sq = 1.0 / jnp.where(on, sq, 1.0)
+    inv_gain_range = jnp.where(on, jnp.minimum(inv_sq, 1.0 / world.wavelength ** 2), 1.0 / world.wavelength ** 2)
+    inv_bearing_range = jnp.where(on, jnp.minimum(inv_sq, 1.0 / MIN_RANGE ** 2), 1.0 / MIN_RANGE ** 2)
+    p2 = x * x + y * y
+    off_centre = p2 > 0
+    px, py, p2 = jnp.where(off_centre, x, -1.0), jnp.where(off_centre, y, 0.0), jnp.where(off_centre, p2, 1.0)
+    pd = px * dx + py * dy
+    sin2 = (pd / p2) * (pd * inv_sq)  # sin^2(gamma)
+    ranging = scale * inv_noise_var * inv_gain_range * inv_sq  # eta / q_d
+    bearing = ranging * bearing_coef * sin2 * inv_bearing_range
+    ranging = ranging * range_coef
+    return bearing * (dy * dy) + ranging * (dx * dx), bearing * (dx * dx) + ranging * (dy * dy), (ranging - bearing) * (dx * dy)
 
 
 __all__ = ["crlb", "crlb_fim", "crlb_closed_form", "fisher_information", "station_fisher",

@@ -71,6 +71,7 @@ DEFAULT_N_SNAPSHOTS = 8
 # asymptotic regime, as it should.
 DEFAULT_SNR_DB = 10.0
 DEFAULT_REF_DISTANCE = 1000.0  # m
+UNROLLED_REGIONS = 32  # World.noise_db_xy writes out the sum over up to this many low-SNR regions
 
 
 def centred_freqs(n_bins: int = DEFAULT_N_BINS, spacing_hz: float = DEFAULT_BIN_SPACING_HZ) -> Array:
@@ -599,19 +600,40 @@ class World:
         """Noise rise over the floor, dB.  points [..., 2] m -> [...]."""
         return self.noise_db_xy(points[..., 0], points[..., 1])
 
+    def region_quadratics(self) -> Tuple[Array, Array, Array]:
+        """The exponents of the low-SNR bumps as quadratic forms: for each region r,
+        -1/2 (p - c_r)^T Sigma_r^-1 (p - c_r) = a_r dx^2 + b_r dx dy + c_r dy^2 with
+        (dx, dy) = p - c_r.  -> (a, b, c), each [R] 1/m^2.
+
+        Sigma_r^-1 = R_r diag(1 / s1^2, 1 / s2^2) R_r^T, R_r the rotation by the region's angle.
+        Computed once per call of :meth:`noise_db_xy`, so a point costs two subtractions, five
+        products and one exponential per region, no division.
+        """
+        c, s = jnp.cos(self.region_angles), jnp.sin(self.region_angles)
+        i1, i2 = 1.0 / self.region_scales[:, 0] ** 2, 1.0 / self.region_scales[:, 1] ** 2
+        return -0.5 * (c * c * i1 + s * s * i2), -(c * s * (i1 - i2)), -0.5 * (s * s * i1 + c * c * i2)
+
     def noise_db_xy(self, x: Array, y: Array) -> Array:
         """:meth:`noise_db` at the points with coordinates ``x``, ``y`` (same shape S, m).  -> S dB.
 
-        The region axis is the leading one of the intermediates ([R, *S]), so the points' axes
-        stay minor and XLA vectorises over them (``dpdjax.crlb.error_bounds`` passes [L, G]).
+        The bumps' exponents are :meth:`region_quadratics`. Up to :data:`UNROLLED_REGIONS`
+        regions the sum over regions is written out, so the whole field is one elementwise
+        loop over the points (XLA vectorises it over their minor axis; ``dpdjax.crlb.error_bounds``
+        passes one station's geometries); more regions go through one [R, *S] intermediate.
         """
-        col = lambda a: a.reshape(a.shape[:1] + (1,) * x.ndim)  # [R] -> [R, 1, ..., 1]
-        c, s = col(jnp.cos(self.region_angles)), col(jnp.sin(self.region_angles))
-        rx = x - col(self.region_centres[:, 0])
-        ry = y - col(self.region_centres[:, 1])
-        u = (rx * c + ry * s) / col(self.region_scales[:, 0])
-        v = (ry * c - rx * s) / col(self.region_scales[:, 1])
-        bumps = jnp.sum(col(self.region_db) * jnp.exp(-0.5 * (u * u + v * v)), axis=0)
+        qa, qb, qc = self.region_quadratics()
+        n_regions = self.region_db.shape[0]
+        if n_regions <= UNROLLED_REGIONS:
+            bumps = jnp.zeros(jnp.broadcast_shapes(x.shape, y.shape), jnp.result_type(x, y))
+            for r in range(n_regions):
+                rx, ry = x - self.region_centres[r, 0], y - self.region_centres[r, 1]
+                bumps = bumps + self.region_db[r] * jnp.exp(rx * (qa[r] * rx + qb[r] * ry) + qc[r] * (ry * ry))
+        else:
+            col = lambda a: a.reshape(a.shape[:1] + (1,) * x.ndim)  # [R] -> [R, 1, ..., 1]
+            rx = x - col(self.region_centres[:, 0])
+            ry = y - col(self.region_centres[:, 1])
+            bumps = jnp.sum(col(self.region_db) * jnp.exp(rx * (col(qa) * rx + col(qb) * ry) + col(qc) * (ry * ry)),
+                            axis=0)
         if self.noise_grid is None:
             return bumps
         return bumps + bilinear_xy(self.noise_grid, x, y, self.half_extent)

@@ -1,31 +1,33 @@
-"""XLA:CPU without YNNPACK fusions: per program where it is measured faster, process-wide on request.
+"""dpdjax's XLA:CPU compile options: measured, per program where they gain, process-wide on request.
 
-jaxlib 0.10's XLA:CPU hands reductions, with the elementwise work fused into them, to YNNPACK
-library fusions by default (``--xla_cpu_experimental_ynn_fusion_type`` lists the fusion types;
-an empty list turns them all off). Whether XLA's own loop emitter is faster depends on the
-program, and for some of dpdjax's programs on the day as well (``python -m benchmarks.xla_options``
-measures every workload both ways in fresh processes, alternating; ``benchmarks/README.md`` has
-the figures and the machine):
+Two options of jaxlib 0.10's XLA:CPU are measured here (``python -m benchmarks.xla_options``
+times every workload with and without the first in fresh processes, alternating;
+``benchmarks/README.md`` has the figures and the machine):
 
-* the batched closed-form bound :func:`dpdjax.crlb.error_bounds` (small reductions over
-  stations and regions next to long elementwise chains) ran 2.4-2.9x faster without them on
-  2026-12-20 (about 4x on an earlier day), and ``jax.vmap`` of ``error_bound`` 3.8-4.6x;
-* on the same day the gradients of those bounds ran 0.61-0.90x as fast without them, the fast
-  environment step 0.81-0.88x and the ``paper_fast`` training update 0.92-0.96x; the ``paper``
-  update 0.89x in one run and 1.20x in the other (an earlier day's measurement had put the
-  training updates 1.1-1.4x faster).
+* ``--xla_cpu_experimental_ynn_fusion_type=`` (:data:`OPTION`, :data:`NO_YNN_FUSIONS`): by
+  default XLA:CPU hands reductions, with the elementwise work fused into them, to YNNPACK
+  library fusions; an empty list of fusion types turns them all off. On 2026-12-20 it made the
+  former ``error_bounds`` (then written with small reductions over stations and regions) 2.4-2.9x
+  faster and ``jax.vmap`` of ``error_bound`` 3.8-4.6x, but the gradients of those bounds ran
+  0.61-0.90x as fast, the fast environment step 0.81-0.88x and the ``paper_fast`` training
+  update 0.92-0.96x (the ``paper`` update 0.89x in one run, 1.20x in the other). So it is not
+  set unless asked for: :func:`apply` before the first JAX computation, ``XLA_FLAGS`` set to
+  :data:`OPTION`, or ``DPDJAX_NO_YNN_FUSIONS=1``, which makes ``import dpdjax`` call it.
+  ``error_bounds`` now writes its sums out and compiles to elementwise loops that XLA does not
+  hand to YNNPACK, so the option no longer changes its program.
+* ``xla_cpu_prefer_vector_width=512`` (:data:`WIDE_VECTORS`): LLVM's preferred vector width for
+  XLA's loops (256 bits by default). On an AVX-512 machine the batched bound
+  :func:`dpdjax.crlb.error_bounds` runs ~1.45x faster with it (66.6 against 95.7 us for 4096
+  geometries on one core, 2026-12-20), so that one program is compiled with it, as a
+  per-program compiler option, when it is called directly (:func:`jit_with_options`; JAX
+  accepts compiler options on top-level programs only, so inside another ``jax.jit``,
+  ``jax.grad`` or ``jax.vmap`` it is the plain program, compiled with the caller's options).
+  On a machine without 512-bit vectors the hint changes nothing.
 
-So dpdjax does not change XLA's defaults for a whole process. It compiles the one program that
-gains on every measurement, :func:`dpdjax.crlb.error_bounds`, with :data:`NO_YNN_FUSIONS` as a
-per-program compiler option when it is called directly (:func:`jit_without_ynn_fusions`; JAX
-accepts compiler options on top-level programs only, so inside another ``jax.jit``,
-``jax.grad`` or ``jax.vmap`` it is the plain program, compiled with the caller's options). A
-user who wants the option everywhere calls :func:`apply` before the first JAX computation (or sets
-``XLA_FLAGS`` to :data:`OPTION`; ``DPDJAX_NO_YNN_FUSIONS=1`` makes ``import dpdjax`` call it).
-The option changes how XLA:CPU schedules reductions, so results can differ from XLA's defaults
-in the last bits of float32 (another summation order), never more; other backends ignore it.
-jax and jaxlib are pinned (pyproject.toml): a jaxlib without the option rejects the per-program
-option at compile time, which ``tests/test_xla_options.py`` would show at once.
+Both change how XLA:CPU compiles, not what it computes: results can differ from XLA's defaults
+in the last bits of float32 (another order of operations), never more; other backends ignore
+them. jax and jaxlib are pinned (pyproject.toml): a jaxlib without an option rejects it at
+compile time, which ``tests/test_xla_options.py`` would show at once.
 """
 
 from __future__ import annotations
@@ -44,6 +46,8 @@ FLAG = "--xla_cpu_experimental_ynn_fusion_type"
 OPTION = FLAG + "="  # an empty list of fusion types: none goes to YNNPACK
 NO_YNN_FUSIONS: Dict[str, str] = {FLAG.lstrip("-"): ""}
 """The same choice as a per-program compiler option, for ``jax.jit(..., compiler_options=...)``."""
+WIDE_VECTORS: Dict[str, int] = {"xla_cpu_prefer_vector_width": 512}
+"""LLVM's preferred vector width for XLA:CPU's loops, as a per-program compiler option."""
 IMPORT_ENV = "DPDJAX_NO_YNN_FUSIONS"  # "1": ``import dpdjax`` calls :func:`apply`
 KEEP_ENV = "DPDJAX_KEEP_XLA_DEFAULTS"  # "1": :func:`apply` changes nothing
 
@@ -80,20 +84,23 @@ def apply_if_requested(environ: MutableMapping[str, str] | None = None) -> str:
     return apply(environ) if env.get(IMPORT_ENV, "") == "1" else "not requested"
 
 
-def jit_without_ynn_fusions(fun: Callable) -> Callable:
-    """``jax.jit(fun)``, compiled with :data:`NO_YNN_FUSIONS` when called outside any JAX
-    transformation, and the plain ``jax.jit(fun)`` (the caller's options) inside one (JAX refuses
-    compiler options on a nested ``jit``). The two are the same computation; the wrapper's
-    ``tuned`` and ``plain`` attributes are the two jitted functions (for ``.lower`` and tests)."""
-    plain = jax.jit(fun)
-    tuned = jax.jit(fun, compiler_options=NO_YNN_FUSIONS)
+def jit_with_options(options: Dict[str, object]) -> Callable[[Callable], Callable]:
+    """A decorator: ``jax.jit(fun)``, compiled with the compiler ``options`` when called outside
+    any JAX transformation, and the plain ``jax.jit(fun)`` (the caller's options) inside one (JAX
+    refuses compiler options on a nested ``jit``). The two are the same computation; the
+    wrapper's ``tuned`` and ``plain`` attributes are the two jitted functions (for ``.lower``
+    and tests)."""
+    def wrap(fun: Callable) -> Callable:
+        plain = jax.jit(fun)
+        tuned = jax.jit(fun, compiler_options=dict(options))
 
-    @functools.wraps(fun)
-    def call(*args, **kwargs):
-        return (tuned if _core.trace_state_clean() else plain)(*args, **kwargs)
+        @functools.wraps(fun)
+        def call(*args, **kwargs):
+            return (call.tuned if _core.trace_state_clean() else call.plain)(*args, **kwargs)
 
-    call.plain, call.tuned = plain, tuned
-    return call
+        call.plain, call.tuned = plain, tuned
+        return call
+    return wrap
 
 
 def in_effect() -> bool:

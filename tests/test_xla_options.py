@@ -1,6 +1,6 @@
-"""dpdjax's XLA:CPU option (dpdjax.xla_options): XLA's defaults stand unless asked for, the
+"""dpdjax's XLA:CPU options (dpdjax.xla_options): XLA's defaults stand unless asked for, the
 process-wide option when asked for (and the user's own choice over it), and ``error_bounds``
-compiled without YNNPACK fusions when called directly, the plain program inside transformations."""
+compiled with wide vectors when called directly, the plain program inside transformations."""
 
 import json
 import os
@@ -66,11 +66,11 @@ def test_importing_dpdjax_keeps_xlas_defaults_unless_asked():
     assert user["ynn"] and user["flags"] == f"{xla_options.FLAG}=reduce"
 
 
-def test_error_bounds_is_compiled_without_ynnpack_at_top_level_and_plain_inside_transformations():
-    """``error_bounds`` called directly runs the program compiled with NO_YNN_FUSIONS (no YNNPACK
-    fusion in its HLO, where the plain program of this jaxlib has one at this size); inside
-    jit, grad and vmap it is the plain program (JAX refuses compiler options on a nested jit);
-    every route gives the same bounds to float32 rounding."""
+def test_error_bounds_is_compiled_with_wide_vectors_at_top_level_and_plain_inside_transformations():
+    """``error_bounds`` called directly runs the program compiled with WIDE_VECTORS, inside jit,
+    grad and vmap the plain program (JAX refuses compiler options on a nested jit); it writes its
+    sums over stations and regions out, so neither program has a reduction handed to YNNPACK
+    (NO_YNN_FUSIONS would change nothing); every route gives the same bounds to float32 rounding."""
     import jax
     import jax.numpy as jnp
 
@@ -79,23 +79,26 @@ def test_error_bounds_is_compiled_without_ynnpack_at_top_level_and_plain_inside_
 
     world = World.create(n_elements=4)
     st = jax.random.uniform(jax.random.PRNGKey(0), (4096, 3, 2), minval=-3000.0, maxval=3000.0)
-    tuned = error_bounds.tuned.lower(world, st).compile().as_text()
-    plain = error_bounds.plain.lower(world, st).compile().as_text()
-    assert "ynn_fusion" not in tuned
-    # the pinned jaxlib fuses this program into YNNPACK by default (a newer one that does not
-    # would make the option moot: this line then says so)
-    assert "ynn_fusion" in plain
-    direct = error_bounds(world, st)
+    seen = []
+    real_tuned = error_bounds.tuned
+    error_bounds.tuned = lambda *a: seen.append("tuned") or real_tuned(*a)
+    try:
+        direct = error_bounds(world, st)
+        inside_jit = jax.jit(lambda s: error_bounds(world, s))(st)
+    finally:
+        error_bounds.tuned = real_tuned
+    assert seen == ["tuned"]  # the direct call, not the one traced inside jit
+    for program in (error_bounds.tuned, error_bounds.plain):
+        assert "ynn_fusion" not in program.lower(world, st).compile().as_text()
     plain_bounds = error_bounds.plain(world, st)
-    # another summation order: float32 rounding, up to ~4e-5 relative in the near-collinear
-    # geometries of this uniform draw (the determinant's cancellation)
-    assert jnp.allclose(direct, plain_bounds, rtol=1e-4, atol=0.0)
-    inside_jit = jax.jit(lambda s: error_bounds(world, s))(st)
+    option = jax.jit(error_bounds.plain, compiler_options=xla_options.NO_YNN_FUSIONS)(world, st)
     inside_vmap = jax.vmap(lambda s: error_bounds(world, s))(st.reshape(64, 64, 3, 2)).reshape(-1)
+    # float32 rounding, up to ~4e-5 relative in the near-collinear geometries of this uniform
+    # draw (the determinant's cancellation)
+    for other in (plain_bounds, option, inside_jit, inside_vmap):
+        assert jnp.allclose(direct, other, rtol=1e-4, atol=0.0)
     grad_direct = jax.grad(lambda s: error_bounds(world, s).sum())(st)
     grad_jit = jax.jit(jax.grad(lambda s: error_bounds(world, s).sum()))(st)
-    for other in (inside_jit, inside_vmap):
-        assert jnp.allclose(direct, other, rtol=1e-4, atol=0.0)
     assert jnp.allclose(grad_direct, grad_jit, rtol=1e-4, atol=1e-6)
 
 
