@@ -20,6 +20,8 @@ Nothing here imports jax; :func:`from_scenario` / :func:`from_world` only read a
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import math
 from typing import NamedTuple, Tuple
 
@@ -437,9 +439,6 @@ def heap_temporaries(threshold_bytes: int = 1 << 28) -> bool:
     over 4096 geometries took ~2.0 ms in one process and ~0.8 ms in another; the benchmarks
     call this first so that NumPy is timed at its best. Returns whether the call took effect
     (False off glibc)."""
-    import ctypes
-    import ctypes.util
-
     name = ctypes.util.find_library("c")
     if name is None:
         return False

@@ -17,7 +17,8 @@ design and its equations: docs/design.md.
 
 XLA's defaults stand unless asked otherwise: ``DPDJAX_NO_YNN_FUSIONS=1`` makes this import turn
 off XLA:CPU's YNNPACK fusions for the whole process (``dpdjax.xla_options``, which says where
-that is faster and where slower); ``dpdjax.crlb.error_bounds`` is compiled without them always.
+that is faster and where slower); ``dpdjax.crlb.error_bounds``, called directly, is compiled
+with 512-bit vectors preferred (the same module).
 """
 
 from dpdjax import xla_options as _xla_options

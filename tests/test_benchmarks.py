@@ -293,3 +293,38 @@ def test_time_to_quality_successor_is_paper_fast():
     assert hp == dataclasses.replace(test.hparams, lr=3e-3)
     with pytest.raises(ValueError, match="^configs"):
         ttq.configuration("bogus")
+
+
+FAULTS = """
+import resource, sys
+import numpy as np
+from benchmarks import numpy_reference as ref
+print(ref.heap_temporaries() if sys.argv[1] == "heap" else None)
+x = np.ones(1 << 17)  # 1 MiB of float64: each temporary of x * 2 is as large
+(x * 2.0).sum()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(50):
+    (x * 2.0).sum()
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="glibc's mallopt")
+def test_heap_temporaries_stops_numpy_faulting_its_temporaries_in():
+    """In a process whose malloc maps every large block fresh (here forced with
+    MALLOC_MMAP_THRESHOLD_; the state the benchmarks' NumPy baselines were found in), a 1 MiB
+    temporary faults its 256 pages in on every operation; after ``heap_temporaries()`` it comes
+    from the heap and is reused."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536", PYTHONPATH=root)
+
+    def faults(mode):
+        out = subprocess.run([sys.executable, "-c", FAULTS, mode], env=env, capture_output=True, text=True,
+                             cwd=root, timeout=120)
+        assert out.returncode == 0, out.stderr[-2000:]
+        flag, n = out.stdout.split()
+        return flag, int(n)
+
+    assert faults("plain")[1] > 50 * 200  # ~257 faults an operation
+    flag, n = faults("heap")
+    assert flag == "True" and n < 500

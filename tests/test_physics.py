@@ -109,3 +109,39 @@ def test_scenario_validation_names_the_field(kwargs, field):
     base.update(kwargs)
     with pytest.raises(ValueError, match=f"^{field}"):
         make_scenario(**base)
+
+
+def test_noise_field_bumps_are_the_rotated_gaussians_written_out_or_batched(x64):
+    """``World.noise_db_xy`` (the bumps' exponents as quadratic forms, ``region_quadratics``) is
+    sum_r peak_r exp(-1/2 (p - c_r)^T Sigma_r^-1 (p - c_r)) with Sigma_r = R diag(s1^2, s2^2) R^T,
+    computed here from the rotation matrices; the batched form used beyond UNROLLED_REGIONS
+    regions gives the same field, and so do the gradients."""
+    import dpdjax.physics as physics
+
+    world = World.random(jax.random.PRNGKey(7), n_regions=6)
+    pts = jax.random.uniform(jax.random.PRNGKey(8), (5, 40, 2), jnp.float64, -5e3, 5e3)
+    expect = np.zeros(pts.shape[:-1])
+    for c, s, a, p in zip(np.asarray(world.region_centres), np.asarray(world.region_scales),
+                          np.asarray(world.region_angles), np.asarray(world.region_db)):
+        rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        prec = rot @ np.diag(1.0 / s ** 2) @ rot.T
+        d = np.asarray(pts) - c
+        expect += p * np.exp(-0.5 * np.einsum("...i,ij,...j->...", d, prec, d))
+    np.testing.assert_allclose(world.noise_db(pts), expect, rtol=1e-12, atol=1e-12)
+    regions = (world.region_centres, world.region_scales, world.region_angles, world.region_db)
+
+    def f(regions, q):
+        c, s, a, p = regions
+        w = world.replace(region_centres=c, region_scales=s, region_angles=a, region_db=p)
+        return jnp.sum(jnp.sin(w.noise_db(q)))
+
+    unrolled, g_unrolled = f(regions, pts), jax.grad(f, argnums=(0, 1))(regions, pts)
+    saved = physics.UNROLLED_REGIONS
+    try:
+        physics.UNROLLED_REGIONS = 0  # every region count takes the batched [R, ...] form
+        batched, g_batched = f(regions, pts), jax.grad(f, argnums=(0, 1))(regions, pts)
+    finally:
+        physics.UNROLLED_REGIONS = saved
+    np.testing.assert_allclose(batched, unrolled, rtol=1e-12)
+    for a, b in zip(jax.tree_util.tree_leaves(g_batched), jax.tree_util.tree_leaves(g_unrolled)):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-15)
