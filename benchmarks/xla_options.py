@@ -1,13 +1,15 @@
-"""dpdjax's XLA:CPU option (``dpdjax.xla_options``) against XLA's defaults, workload by workload.
+"""dpdjax's XLA:CPU options (``dpdjax.xla_options``) against XLA's defaults, workload by workload.
 
     python -m benchmarks.xla_options [--rounds 2] [--out benchmarks/xla_options.json]
     python -m benchmarks.xla_options --quick --out /tmp/xla_options.json   # tiny sizes (the test)
 
-The variants: ``xla_default`` (XLA's defaults, what ``import dpdjax`` keeps) and
-``dpdjax_option`` (``DPDJAX_NO_YNN_FUSIONS=1``: the option for the whole process). XLA reads
-its flags once per process, so every variant runs in a fresh subprocess of this
-module (``--worker``), and the variants alternate ``--rounds`` times (default, option, default,
-option, ...) so that a drift of the machine's speed falls on both. Each worker times, with the
+The variants: ``xla_default`` (XLA's defaults, what ``import dpdjax`` keeps),
+``dpdjax_option`` (``DPDJAX_NO_YNN_FUSIONS=1``: YNNPACK fusions off for the whole process) and
+``wide_vectors`` (``XLA_FLAGS=--xla_cpu_prefer_vector_width=512``: what ``error_bounds`` is
+compiled with, for the whole process). XLA reads its flags once per process, so every variant
+runs in a fresh subprocess of this module (``--worker``), and the variants alternate
+``--rounds`` times (default, option, wide, default, ...) so that a drift of the machine's speed
+falls on all. Each worker times, with the
 best of several calls after a warm-up:
 
 * ``error_bound_ms``: ``jax.vmap`` of ``error_bound(world.scenario(s))`` over 4096 geometries
@@ -38,7 +40,8 @@ from dpdjax.cliutil import OneLineParser, ranged, run_command
 from dpdjax.runio import atomic_write_json
 
 DEFAULT_OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "xla_options.json")
-VARIANTS = ("xla_default", "dpdjax_option")
+VARIANTS = ("xla_default", "dpdjax_option", "wide_vectors")
+WIDE_FLAG = "--xla_cpu_prefer_vector_width=512"  # the wide_vectors variant: dpdjax.xla_options.WIDE_VECTORS for the whole process
 # workload -> whether larger is better (rates) or smaller (milliseconds)
 HIGHER_IS_BETTER = {"error_bound_ms": False, "grad_ms": False, "error_bounds_ms": False, "grad_bounds_ms": False,
                     "env_reference": True, "env_fast": True, "train_paper_fast": True, "train_paper": True}
@@ -91,8 +94,9 @@ def worker(quick: bool) -> dict:
 
 def run_variant(variant: str, quick: bool) -> dict:
     env = dict(os.environ)
-    flags = " ".join(t for t in env.get("XLA_FLAGS", "").split() if not t.startswith("--xla_cpu_experimental_ynn"))
-    env["XLA_FLAGS"] = flags
+    flags = " ".join(t for t in env.get("XLA_FLAGS", "").split()
+                     if not t.startswith(("--xla_cpu_experimental_ynn", "--xla_cpu_prefer_vector_width")))
+    env["XLA_FLAGS"] = f"{flags} {WIDE_FLAG}".strip() if variant == "wide_vectors" else flags
     env.pop("DPDJAX_KEEP_XLA_DEFAULTS", None)
     if variant == "dpdjax_option":
         env["DPDJAX_NO_YNN_FUSIONS"] = "1"
@@ -109,15 +113,20 @@ def run_variant(variant: str, quick: bool) -> dict:
 
 
 def summarise(runs: list) -> dict:
-    """Each variant's best figure per workload over the rounds, and option / default ratios
-    (as speed-ups: > 1 means dpdjax's option is faster)."""
+    """Each variant's best figure per workload over the rounds, and variant / default ratios as
+    speed-ups (> 1 means the variant is faster): ``speedup_of_option`` for ``dpdjax_option``,
+    ``speedup_of_wide_vectors`` for ``wide_vectors`` (variants without runs are left out)."""
     best = {}
     for v in VARIANTS:
         mine = [r for r in runs if r["variant"] == v]
-        best[v] = {k: (max if up else min)(r[k] for r in mine) for k, up in HIGHER_IS_BETTER.items()}
-    ratio = {k: (best["dpdjax_option"][k] / best["xla_default"][k] if up
-                 else best["xla_default"][k] / best["dpdjax_option"][k]) for k, up in HIGHER_IS_BETTER.items()}
-    return dict(best=best, speedup_of_option=ratio)
+        if mine:
+            best[v] = {k: (max if up else min)(r[k] for r in mine) for k, up in HIGHER_IS_BETTER.items()}
+    out = dict(best=best)
+    for v, name in (("dpdjax_option", "speedup_of_option"), ("wide_vectors", "speedup_of_wide_vectors")):
+        if v in best:
+            out[name] = {k: (best[v][k] / best["xla_default"][k] if up else best["xla_default"][k] / best[v][k])
+                         for k, up in HIGHER_IS_BETTER.items()}
+    return out
 
 
 def main(argv=None) -> int:
@@ -137,9 +146,10 @@ def main(argv=None) -> int:
             runs.append(res)
             print(f"round {r + 1} {v:14s} " + "  ".join(f"{k} {res[k]:,.2f}" for k in HIGHER_IS_BETTER), flush=True)
     summary = summarise(runs)
-    for k, s in summary["speedup_of_option"].items():
-        print(f"{k:18s} default {summary['best']['xla_default'][k]:>12,.2f}  option "
-              f"{summary['best']['dpdjax_option'][k]:>12,.2f}  speed-up {s:.2f}x")
+    for k in HIGHER_IS_BETTER:
+        print(f"{k:18s} default {summary['best']['xla_default'][k]:>12,.2f}  no YNN "
+              f"{summary['best']['dpdjax_option'][k]:>12,.2f} ({summary['speedup_of_option'][k]:.2f}x)  wide vectors "
+              f"{summary['best']['wide_vectors'][k]:>12,.2f} ({summary['speedup_of_wide_vectors'][k]:.2f}x)")
     from benchmarks.run import machine_info
     atomic_write_json(a.out, dict(runs=runs, **summary, rounds=a.rounds, quick=a.quick, machine=machine_info(),
                                   date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())))

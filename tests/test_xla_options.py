@@ -106,9 +106,12 @@ def test_benchmark_summary_takes_each_variants_best_and_orients_the_ratio():
     def run(variant, scale):
         r = {k: (100.0 * scale if up else 10.0 / scale) for k, up in HIGHER_IS_BETTER.items()}
         return dict(r, variant=variant)
-    runs = [run("xla_default", 1.0), run("dpdjax_option", 2.0), run("xla_default", 1.25), run("dpdjax_option", 1.5)]
+    runs = [run("xla_default", 1.0), run("dpdjax_option", 2.0), run("wide_vectors", 0.5),
+            run("xla_default", 1.25), run("dpdjax_option", 1.5), run("wide_vectors", 0.25)]
     s = summarise(runs)
     for k, up in HIGHER_IS_BETTER.items():
         assert s["best"]["xla_default"][k] == pytest.approx(125.0 if up else 8.0)
         assert s["best"]["dpdjax_option"][k] == pytest.approx(200.0 if up else 5.0)
         assert s["speedup_of_option"][k] == pytest.approx(1.6)  # faster either way reads > 1
+        assert s["speedup_of_wide_vectors"][k] == pytest.approx(0.4)  # slower either way reads < 1
+    assert "speedup_of_wide_vectors" not in summarise(runs[:2])  # a variant without runs is left out
