@@ -14,7 +14,9 @@ times every workload with and without the first in fresh processes, alternating;
   set unless asked for: :func:`apply` before the first JAX computation, ``XLA_FLAGS`` set to
   :data:`OPTION`, or ``DPDJAX_NO_YNN_FUSIONS=1``, which makes ``import dpdjax`` call it.
   ``error_bounds`` now writes its sums out and compiles to elementwise loops that XLA does not
-  hand to YNNPACK, so the option no longer changes its program.
+  hand to YNNPACK, so the option no longer changes its program; measured again after that
+  change (13:48 UTC), the option made ``jax.vmap(error_bound)`` 2.70x and the reference
+  environment 1.21x faster, the fast environment 0.73x and the ``paper`` update 0.88x.
 * ``xla_cpu_prefer_vector_width=512`` (:data:`WIDE_VECTORS`): LLVM's preferred vector width for
   XLA's loops (256 bits by default). On an AVX-512 machine the batched bound
   :func:`dpdjax.crlb.error_bounds` runs ~1.45x faster with it (66.6 against 95.7 us for 4096
@@ -22,7 +24,9 @@ times every workload with and without the first in fresh processes, alternating;
   per-program compiler option, when it is called directly (:func:`jit_with_options`; JAX
   accepts compiler options on top-level programs only, so inside another ``jax.jit``,
   ``jax.grad`` or ``jax.vmap`` it is the plain program, compiled with the caller's options).
-  On a machine without 512-bit vectors the hint changes nothing.
+  For the whole process (``XLA_FLAGS=--xla_cpu_prefer_vector_width=512``) it changed no other
+  workload measurably (0.83-1.07x, the same run), so it is set for that one program only. On a
+  machine without 512-bit vectors the hint changes nothing.
 
 Both change how XLA:CPU compiles, not what it computes: results can differ from XLA's defaults
 in the last bits of float32 (another order of operations), never more; other backends ignore
