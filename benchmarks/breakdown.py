@@ -7,7 +7,7 @@ the inputs it sees inside ``LocationEnv.step`` (or the trainer's ``update_step``
 best-of-N after compilation (:func:`dpdjax.timing.best_of`):
 
 * env step: ``env.move``, ``world.scenario``, ``env.sense``, ``env.track``, ``env.observe``,
-  ``env.reward(error_bound(...))`` and the step's info, then the whole ``env.step``, and
+  ``env.reward(env.true_bound(...))`` and the step's info, then the whole ``env.step``, and
   ``env.reset`` amortised over an episode;
 * fast-path candidates: the reference environment, each of ``dpdjax.env.FAST_KERNELS`` alone
   and all of them, as whole random-policy rollouts timed in interleaved rounds, and the normal
@@ -39,7 +39,6 @@ import jax.numpy as jnp
 
 from dpdjax.cliutil import OneLineParser, ranged, run_command
 from dpdjax.config import PRESETS
-from dpdjax.crlb import error_bound
 from dpdjax import rng
 from dpdjax.env import FAST_KERNELS, EnvConfig, LocationEnv, random_rollout
 from dpdjax.runio import atomic_write_json
@@ -57,8 +56,10 @@ def log(msg: str) -> None:
 # ---------------------------------------------------------------------------------------
 # ONE ENVIRONMENT STEP
 # ---------------------------------------------------------------------------------------
-def profile_env_step(n_envs: int, repeats: int) -> List[Dict]:
-    env = LocationEnv(EnvConfig())
+def profile_env_step(n_envs: int, repeats: int, env_config: EnvConfig = EnvConfig()) -> List[Dict]:
+    """The pieces of one ``env.step`` of ``env_config`` (default: the reference kernels),
+    vmapped over ``n_envs`` episodes, each jitted alone; rows as printed by :func:`print_profile`."""
+    env = LocationEnv(env_config)
     params = env.default_params()
     world = params.world
     L, A, T = env.config.n_stations, env.config.n_actions, env.config.t_max
@@ -75,7 +76,7 @@ def profile_env_step(n_envs: int, repeats: int) -> List[Dict]:
     sense = vm(env.sense, (0, None, 0))
     track = vm(env.track, (0, 0, 0, None))
     observe = vm(env.observe, (0, 0, 0, 0, None))
-    reward = vm(lambda truth: env.reward(error_bound(truth)), (0,))
+    reward = vm(lambda s, truth, w: env.reward(env.true_bound(w, s, truth)), (0, 0, None))
     info = vm(lambda s, e, w: (w.in_low_snr(s), jnp.linalg.norm(e - w.emitter)), (0, 0, None))
     step = vm(env.step, (0, 0, 0, None))
 
@@ -91,7 +92,7 @@ def profile_env_step(n_envs: int, repeats: int) -> List[Dict]:
         ("env.sense: sample_statistic + known scenario", sense, (keys, world, truth)),
         (f"env.track: DPD tracker, {env.config.n_track} Newton step(s)", track, (u, known, state.estimate, world)),
         ("env.observe: features (SNR, bearing, positions)", observe, (u, known, state.t + 1, estimate, world)),
-        ("env.reward(error_bound): closed-form CRLB + log", reward, (truth,)),
+        ("env.reward(env.true_bound): closed-form CRLB + log", reward, (stations, truth, world)),
         ("info (in_low_snr, estimate error)", info, (stations, estimate, world)),
     ]
     log(f"profile: env step pieces, {n_envs} episodes")
@@ -222,18 +223,21 @@ def main(argv=None) -> int:
     p.add_argument("--preset", choices=sorted(PRESETS), default="paper")
     p.add_argument("--repeats", type=ranged(int, 1), default=5)
     p.add_argument("--quick", action="store_true", help="64 episodes and the test preset")
+    p.add_argument("--env-kernels", choices=("reference", "fast"), default="reference",
+                   help="the kernels of the profiled env.step: EnvConfig() or EnvConfig().fast()")
     p.add_argument("--out", default=DEFAULT_OUT)
     a = p.parse_args(argv)
     n_envs, preset = (64, "test") if a.quick else (a.n_envs, a.preset)
     load0 = os.getloadavg()
-    env_rows = profile_env_step(n_envs, a.repeats)
+    env_config = EnvConfig().fast() if a.env_kernels == "fast" else EnvConfig()
+    env_rows = profile_env_step(n_envs, a.repeats, env_config)
     steps = 10 if a.quick else 100
     cand_rows = profile_candidates(n_envs, steps, a.repeats, PRESETS[preset].config.env)
     upd_rows = profile_update(preset, max(2, a.repeats - 2))
     result = dict(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                   device=str(jax.devices()[0]), jax=jax.__version__, cpu_count=os.cpu_count(),
                   loadavg_start=list(load0), loadavg_end=list(os.getloadavg()), n_envs=n_envs, preset=preset,
-                  env_step=env_rows, update=upd_rows, env_candidates=cand_rows, candidate_steps=steps)
+                  env_kernels=a.env_kernels, env_step=env_rows, update=upd_rows, env_candidates=cand_rows, candidate_steps=steps)
     print_profile(f"env.step, vmapped over {n_envs} episodes (best of {a.repeats}; % of the whole step, "
                   "per env-step):", env_rows, True)
     print_profile(f"{preset} preset update (% of the whole update):", upd_rows, False)

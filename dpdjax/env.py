@@ -52,7 +52,7 @@ import jax.numpy as jnp
 from flax import struct
 
 import dpdjax.systems as systems
-from dpdjax.crlb import EMITTER_REWARDS, combine_bounds, error_bound, error_bounds_multi
+from dpdjax.crlb import EMITTER_REWARDS, combine_bounds, error_bound, error_bounds, error_bounds_multi
 from dpdjax.estimator import (DERIVATIVES, bearing_cosine, estimate_from_statistic, estimate_multi_from_statistic,
                               refine, refine_each)
 from dpdjax.fastmath import check_trig
@@ -67,8 +67,10 @@ N_SHARED_FEATURES = 2  # per emitter: (estimate - station) / h with ``share_esti
 N_RULE_FEATURES = 2  # with ``rule_action``: the rule's proposed move / the longest move
 # The environment's fast path: polynomial phase factors and the closed-form Newton step
 # (benchmarks/breakdown.py times each against the reference; tests/test_fast_kernels.py compares).
-FAST_KERNELS = dict(trig="polynomial", tracker_derivatives="horner", materialize=True, reset_search="horner")
+FAST_KERNELS = dict(trig="polynomial", tracker_derivatives="horner", materialize=True, reset_search="horner",
+                    bound_form="rational")
 RESET_SEARCHES = ("fft", "horner")  # how the reset's grid search evaluates eq. 14 (dpdjax.estimator.COST_METHODS)
+BOUND_FORMS = ("scenario", "rational")  # how the reward's bound is computed (EnvConfig.bound_form)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,6 +100,12 @@ class EnvConfig:
         "fft" (the FFT delay table with linear interpolation, ~0.5% accurate; the reference)
         or "horner" (the exact sum over bins by Horner's rule, one vectorised loop; see
         :func:`dpdjax.estimator.cost_from_statistic`).
+      bound_form: how the reward's bound B_t is computed for the "dpd" system with one emitter
+        (the other systems and H >= 2 have their own bounds): "scenario" (the closed form
+        :func:`dpdjax.crlb.error_bound` of the true :class:`Scenario`; the reference) or
+        "rational" (:func:`dpdjax.crlb.error_bounds` of the world and the stations: the same
+        bound by per-station terms rational in the coordinates, equal to float32 rounding,
+        whose arithmetic vectorises over the episodes of a ``jax.vmap``; ~30x cheaper there).
       materialize: compute the sampled statistic once, as the output of a loop
         (:func:`dpdjax.fusion.materialized`), so that XLA cannot recompute it inside each
         consumer, and store its mean and normal draws before they are combined
@@ -154,6 +162,7 @@ class EnvConfig:
     emitter_reward: str = "mean"
     rule_action: bool = False
     reset_search: str = "fft"
+    bound_form: str = "scenario"
 
     def __post_init__(self):
         def bad(field, msg):
@@ -181,6 +190,8 @@ class EnvConfig:
             bad("tracker_derivatives", f"must be one of {DERIVATIVES}, got {self.tracker_derivatives!r}")
         if self.reset_search not in RESET_SEARCHES:
             bad("reset_search", f"must be one of {RESET_SEARCHES}, got {self.reset_search!r}")
+        if self.bound_form not in BOUND_FORMS:
+            bad("bound_form", f"must be one of {BOUND_FORMS}, got {self.bound_form!r}")
         if not (isinstance(self.reset_refine, int) and self.reset_refine >= 0):
             bad("reset_refine", f"must be an integer >= 0, got {self.reset_refine!r}")
         systems.check_system(self.system)
@@ -379,6 +390,7 @@ class LocationEnv:
         self._moves = action_displacements(config)
         self._bound = (error_bound if config.system == "dpd"
                        else lambda scenario: systems.error_bound(scenario, config.system))
+        self._rational_bound = config.bound_form == "rational" and config.system == "dpd" and not self._multi
 
     def default_params(self) -> EnvParams:
         return EnvParams(world=World.default(self.config.n_emitters))
@@ -441,6 +453,12 @@ class LocationEnv:
         if self._multi:
             return self.combine(error_bounds_multi(truth))
         return self._bound(truth)
+
+    def true_bound(self, world: World, stations: Array, truth: Scenario | MultiScenario) -> Array:
+        """The reward's bound B_t of stations [L, 2] m in ``world``, ``truth`` their true scenario
+        (:meth:`truth`), m.  [] With ``bound_form="rational"`` (system "dpd", one emitter):
+        :func:`dpdjax.crlb.error_bounds` of the world and the stations, else :meth:`bound`."""
+        return error_bounds(world, stations) if self._rational_bound else self.bound(truth)
 
     def combine(self, emitter_bounds: Array) -> Array:
         """Per-emitter bounds [H] m -> the reward's bound [] m (each capped at ``bound_cap``,
@@ -556,7 +574,7 @@ class LocationEnv:
         u, known = self.sense(k_sense, world, truth)
         estimate = self.locate(u, known, world)
         t = jnp.zeros((), jnp.int32)
-        state = EnvState(stations=stations, estimate=estimate, t=t, bound=self.bound(truth),
+        state = EnvState(stations=stations, estimate=estimate, t=t, bound=self.true_bound(world, stations, truth),
                          clear_level=self.clear_level(u, known, t, estimate, world))
         obs = self.observe(u, known, t, estimate, world)
         if self.config.rule_action:
@@ -575,7 +593,7 @@ class LocationEnv:
         estimate = self.track(u, known, state.estimate, world)
         t = state.t + 1
         emitter_bounds = error_bounds_multi(truth) if self._multi else None  # [H] m, computed once
-        bound = self.bound(truth) if emitter_bounds is None else self.combine(emitter_bounds)
+        bound = self.true_bound(world, stations, truth) if emitter_bounds is None else self.combine(emitter_bounds)
         new_state = EnvState(stations=stations, estimate=estimate, t=t, bound=bound,
                              clear_level=self.clear_level(u, known, t, estimate, world, state.clear_level))
         obs = self.observe(u, known, t, estimate, world, state.clear_level)

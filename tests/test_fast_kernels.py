@@ -111,8 +111,9 @@ def test_materialized_returns_the_function_values():
 
 
 def test_fast_environment_follows_the_reference_on_the_same_keys():
-    """Same keys, same actions: the geometry and hence the reward are identical; observations
-    and the tracked estimate agree to rounding over a whole episode."""
+    """Same keys, same actions: the geometry is identical, so the reward agrees to float32
+    rounding (the rational form of the bound: another order of the same arithmetic);
+    observations and the tracked estimate agree to rounding over a whole episode."""
     cfg = EnvConfig(t_max=8)
     fast = cfg.fast()
     assert all(getattr(fast, k) == v for k, v in FAST_KERNELS.items())
@@ -137,15 +138,41 @@ def test_fast_environment_follows_the_reference_on_the_same_keys():
 
     r0, a0, c0, e0 = episode(cfg)
     r1, a1, c1, e1 = episode(fast)
-    np.testing.assert_array_equal(r1, r0)
+    np.testing.assert_allclose(r1, r0, rtol=0, atol=1e-5)  # r = -log10 B: 1e-5 is 2.3e-5 relative in B
     np.testing.assert_allclose(a1, a0, atol=2e-3)
     np.testing.assert_allclose(c1, c0, atol=2e-3)
     assert float(jnp.max(jnp.abs(e1 - e0))) < 2.0  # metres, over 8 tracked steps
     assert float(jnp.mean(jnp.abs(e1 - e0))) < 0.1
 
 
+@pytest.mark.parametrize("system,n_emitters", [("dpd", 1), ("aoa", 1), ("dpd", 2)])
+def test_rational_bound_form_is_the_scenario_bound(system, n_emitters):
+    """``bound_form="rational"`` gives the reward's bound of the true scenario to float32
+    rounding, vmapped over episodes on random maps (each with its own emitter) as the
+    generalist presets run it; systems and H >= 2 without a rational form keep their own bound."""
+    ref = LocationEnv(EnvConfig(system=system, n_emitters=n_emitters))
+    rat = LocationEnv(EnvConfig(system=system, n_emitters=n_emitters, bound_form="rational"))
+    keys = jax.random.split(jax.random.PRNGKey(4), 16)
+    if n_emitters == 1:
+        worlds = jax.vmap(lambda k: World.random(k, random_emitter=True))(keys)
+    else:
+        worlds = jax.tree.map(lambda x: jnp.broadcast_to(x, (16,) + jnp.shape(x)), World.default(n_emitters))
+    stations = jax.vmap(ref.sample_starts)(keys, worlds)
+    stations = stations.at[:, 1].set(jax.random.uniform(jax.random.PRNGKey(5), (16, 2), minval=-4e3, maxval=4e3))
+    stations = jax.vmap(lambda w, s: w.project(s))(worlds, stations)
+
+    def bounds(env):
+        return jax.jit(jax.vmap(lambda w, s: env.true_bound(w, s, env.truth(w, s))))(worlds, stations)
+    b_ref, b_rat = bounds(ref), bounds(rat)
+    assert np.all(np.isfinite(b_ref)) and float(jnp.min(b_ref)) > 0
+    if system == "dpd" and n_emitters == 1:
+        np.testing.assert_allclose(b_rat, b_ref, rtol=1e-5)
+    else:
+        np.testing.assert_array_equal(b_rat, b_ref)
+
+
 @pytest.mark.parametrize("field,value", [("trig", "fast"), ("tracker_derivatives", "numeric"), ("reset_refine", -1),
-                                         ("reset_search", "grid")])
+                                         ("reset_search", "grid"), ("bound_form", "exact")])
 def test_fast_path_fields_are_checked(field, value):
     with pytest.raises(ValueError, match=field):
         EnvConfig(**{field: value})
