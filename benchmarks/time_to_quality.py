@@ -95,14 +95,14 @@ def curve(name: str, seed: int, eval_every: int, updates: int, preset: str, log=
     t0 = time.perf_counter()
     chunk = make_chunk(config, eval_every).lower(runner, hp).compile()
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(evaluate(config, runner.params))  # compile the evaluation before the clock
+    jax.block_until_ready(evaluate(config, runner.policy))  # compile the evaluation before the clock
     wall, points = 0.0, []
     for done in range(eval_every, updates + 1, eval_every):
         t0 = time.perf_counter()
         runner, metrics = chunk(runner, hp)
         jax.block_until_ready(runner.params)
         wall += time.perf_counter() - t0
-        greedy, _ = evaluate(config, runner.params)
+        greedy, _ = evaluate(config, runner.policy)
         bound = float(np.asarray(greedy.bounds[-1]).mean())
         points.append(dict(update=done, train_wall_s=wall, greedy_final_bound_m=bound,
                            training_final_bound_m=float(np.asarray(metrics["final_bound"])[-1])))

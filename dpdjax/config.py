@@ -100,6 +100,12 @@ class TrainConfig:
         -log pi(rule | o). It is the KL divergence from the deterministic rule policy to pi,
         a regulariser that keeps the policy on the rule wherever the advantages do not pay
         for leaving it (docs/design.md section 6).
+      param_average: decay rho of an exponential moving average of the parameters, updated
+        after every update, avg <- rho avg + (1 - rho) params (Polyak averaging; 0: none, the
+        default). The average is the policy that evaluations and the summary use
+        (``RunnerState.policy``); training, its rollouts and the optimiser use the parameters
+        themselves. An average over ~1 / (1 - rho) updates damps the update-to-update noise of
+        the final policy.
     """
 
     env: EnvConfig = EnvConfig()
@@ -124,6 +130,7 @@ class TrainConfig:
     decoder_input: str = "observation"
     rule_prior: float = 0.0
     rule_imitation: float = 0.0
+    param_average: float = 0.0
 
     def __post_init__(self):
         def bad(field, msg):
@@ -165,6 +172,9 @@ class TrainConfig:
             bad("rule_imitation", f"must be a number in [0, 100], got {self.rule_imitation!r}")
         if self.rule_imitation and not self.env.rule_action:
             bad("rule_imitation", "needs env.rule_action=True")
+        if not (isinstance(self.param_average, (int, float)) and not isinstance(self.param_average, bool)
+                and 0.0 <= self.param_average < 1.0):
+            bad("param_average", f"must be a number in [0, 1), got {self.param_average!r}")
         if self.random_worlds and self.env.n_emitters > 1:
             bad("random_worlds", f"draws maps with one emitter, got env.n_emitters = {self.env.n_emitters}")
 

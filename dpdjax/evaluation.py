@@ -207,7 +207,7 @@ def evaluate_run_dir(run_dir: str, out: str, *, step: Optional[int] = None, epis
     else:
         env_params = eval_env_params(config)
     key = jax.random.PRNGKey(config.eval_seed)
-    greedy, rand = jax.device_get(evaluate(config, run.runner.params, env_params, key))
+    greedy, rand = jax.device_get(evaluate(config, run.runner.policy, env_params, key))
     result = dict(summarize(greedy, rand), n_episodes=n, run=str(run_dir), step=run.step, seed=run.seed,
                   preset=run.preset, map=None if map_path is None else str(map_path))
     world = jax.tree.map(lambda x: x[0], env_params.world)

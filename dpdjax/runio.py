@@ -171,7 +171,7 @@ class Run:
       directory: the run directory.
       config: its :class:`~dpdjax.config.TrainConfig`.
       hparams: the :class:`~dpdjax.config.HParams` it trained with.
-      runner: the restored :class:`~dpdjax.train.RunnerState` (``runner.params``).
+      runner: the restored :class:`~dpdjax.train.RunnerState` (``runner.policy``: the parameters to evaluate).
       step: the checkpoint's update count.
       seed, preset, comm: from config.json.
       metrics: the metrics rows up to ``step``.
@@ -231,13 +231,13 @@ def load_run(directory, step: Optional[int] = None):
 
     Returns:
       (config, runner, meta): the :class:`~dpdjax.config.TrainConfig`, the restored
-      :class:`~dpdjax.train.RunnerState` (``runner.params`` are the networks' parameters) and
+      :class:`~dpdjax.train.RunnerState` (``runner.policy`` are the parameters to evaluate) and
       a dict with ``step``, ``seed``, ``preset``, ``comm``, ``hparams`` (the
       :class:`~dpdjax.config.HParams` it was trained with) and the metrics rows read so far.
 
     Example:
       >>> config, runner, meta = load_run("runs/paper")
-      >>> traj, rand = evaluate(config, runner.params)
+      >>> traj, rand = evaluate(config, runner.policy)
     """
     run = read_run(directory, step)
     return run.config, run.runner, dict(step=run.step, seed=run.seed, preset=run.preset, comm=run.comm,

@@ -73,12 +73,21 @@ class Trajectory:
 
 @struct.dataclass
 class RunnerState:
-    """Everything a chunk of training carries (and a checkpoint stores)."""
+    """Everything a chunk of training carries (and a checkpoint stores).
+
+    ``average``: the moving average of ``params`` (``TrainConfig.param_average`` > 0), else
+    None. :attr:`policy` is what evaluations deploy."""
 
     params: Any
     opt_state: Any
     key: Array
     update: Array  # [] int32, updates done
+    average: Any = None
+
+    @property
+    def policy(self):
+        """The parameters to evaluate: the moving average where one is kept, else ``params``."""
+        return self.params if self.average is None else self.average
 
 
 class Components(NamedTuple):
@@ -396,7 +405,10 @@ def update_step(parts: Components, runner: RunnerState, hp: HParams) -> Tuple[Ru
                    final_bound=jnp.mean(traj.bounds[-1]), mean_bound=jnp.mean(traj.bounds),
                    final_in_low_snr=jnp.mean(traj.in_low_snr[-1]), message_bits=bits,
                    message_active_dims=active)
-    new = RunnerState(params=params, opt_state=opt_state, key=key, update=runner.update + 1)
+    average = None
+    if runner.average is not None:  # Polyak averaging (TrainConfig.param_average)
+        average = optax.incremental_update(params, runner.average, 1.0 - cfg.param_average)
+    new = RunnerState(params=params, opt_state=opt_state, key=key, update=runner.update + 1, average=average)
     return new, metrics
 
 
@@ -410,7 +422,8 @@ def init_runner(parts: Components, key: Array, hp: HParams) -> RunnerState:
         k_params, k_run = jax.random.split(key)
         params = init_params(parts, k_params)
         return RunnerState(params=params, opt_state=make_optimizer(hp).init(params), key=k_run,
-                           update=jnp.zeros((), jnp.int32))
+                           update=jnp.zeros((), jnp.int32),
+                           average=params if parts.config.param_average > 0 else None)
 
     return jax.jit(init)(key)
 

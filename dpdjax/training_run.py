@@ -177,7 +177,7 @@ def _train_and_evaluate(out, config, hparams, *, preset, seed, runner, rows, man
 
     # EVALUATION on fixed starts: trained (greedy), random policy, initial geometry.
     t0 = time.perf_counter()
-    greedy, rand = to_host(evaluate(config, runner.params, mesh=mesh))
+    greedy, rand = to_host(evaluate(config, runner.policy, mesh=mesh))
     summary = dict(
         summarize(greedy, rand),
         params_digest=params_digest(to_host(runner.params)),

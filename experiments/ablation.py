@@ -115,7 +115,7 @@ def train_and_score(config: TrainConfig, hps: List[HParams], seeds: List[int], f
             walls["train_compile_s"] += c_s
             walls["train_s"] += r_s
             t0 = time.perf_counter()
-            greedy, _ = evaluate(config, runner.params)
+            greedy, _ = evaluate(config, runner.policy)
             bounds.append(float(np.asarray(greedy.bounds[-1], np.float64).mean()))
             walls["evaluate_s"] += time.perf_counter() - t0
             returns.append(stats.final_mean(np.asarray(metrics["episode_return"])))

@@ -33,7 +33,7 @@ def run_row(directory: str) -> dict:
     """Evaluate one run directory: bounds and shared-position statistics over its starts."""
     run = read_run(directory)
     config = run.config
-    greedy, _ = evaluate(config, run.runner.params)
+    greedy, _ = evaluate(config, run.runner.policy)
     b = np.asarray(greedy.bounds[-1], np.float64)  # [N] m
     sep = min_separation(np.asarray(greedy.stations[-1], np.float64))  # [N] m
     shared = sep < CLUMP_M

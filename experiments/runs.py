@@ -114,7 +114,7 @@ def quick_runs(preset: ExperimentPreset, cache: Path) -> Dict[str, List[TrainedR
             (runner, metrics), c_s, r_s = timed(("train", config), jax.vmap(make_train(config)), (keys, hp),
                                                 fast=preset.fast_compile)
             for i, (v, s) in enumerate(members):
-                params = jax.device_get(jax.tree.map(lambda x: x[i], runner.params))
+                params = jax.device_get(jax.tree.map(lambda x: x[i], runner.policy))
                 (d / f"{v}_s{s}.msgpack").write_bytes(serialization.msgpack_serialize(params))
                 np.savez(d / f"{v}_s{s}_metrics.npz", **{k: np.asarray(m[i]) for k, m in metrics.items()})
             walls[str(comm)] = dict(compile_s=c_s, run_s=r_s)
@@ -145,7 +145,7 @@ def load_trained(directory: Path, variant: str) -> TrainedRun:
     summary = run.summary
     wall = summary["wall_time_s"] if summary and "wall_time_s" in summary else sum(r["wall_s"] for r in run.metrics)
     return TrainedRun(variant=variant, seed=run.seed, config=run.config, hparams=run.hparams,
-                      params=run.runner.params, metrics=metrics_arrays(run.metrics), train_wall_s=float(wall),
+                      params=run.runner.policy, metrics=metrics_arrays(run.metrics), train_wall_s=float(wall),
                       source=str(directory), summary=summary)
 
 

@@ -143,7 +143,7 @@ def main(argv=None) -> dict:
     for ev in systems:
         for tr in systems:
             for i, run in enumerate(policies[tr]):
-                greedy, rand = jax.device_get(evaluate(in_system(run.config, ev), run.runner.params))
+                greedy, rand = jax.device_get(evaluate(in_system(run.config, ev), run.runner.policy))
                 cap = run.config.env.bound_cap
                 final = np.minimum(np.asarray(greedy.bounds[-1]), cap)
                 per_seed[tr][ev].append(float(final.mean()))

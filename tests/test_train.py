@@ -193,3 +193,43 @@ def test_every_update_reports_to_the_host_without_changing_results():
     assert params_digest(r_plain.params) == params_digest(r_rep.params)
     assert sorted(u for u, _ in seen) == [1, 2, 3]
     np.testing.assert_allclose([b for _, b in sorted(seen)], bounds, rtol=1e-6)
+
+
+def test_parameter_average_is_the_exponential_moving_average_and_leaves_training_alone(tmp_path):
+    """``param_average`` = rho keeps avg <- rho avg + (1 - rho) params after every update,
+    starting from the initial parameters; the training parameters, the optimiser and the
+    metrics are those of the same run without it; ``policy`` is the average; a checkpoint
+    restores it."""
+    from dpdjax.runio import checkpoint_manager, restore_latest, save_checkpoint
+    rho = 0.7
+    avg_cfg = dataclasses.replace(TINY, param_average=rho)
+    hp = HParams()
+    plain = init_runner(make_components(TINY), jax.random.PRNGKey(0), hp)
+    avg = init_runner(make_components(avg_cfg), jax.random.PRNGKey(0), hp)
+    assert plain.average is None and plain.policy is plain.params
+    def close(a, b, **kw):
+        jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, **kw), a, b)
+    close(avg.average, avg.params, rtol=0, atol=0)
+    expected = avg.params
+    step_plain, step_avg = make_chunk(TINY, 1), make_chunk(avg_cfg, 1)
+    for _ in range(3):
+        plain, m_plain = step_plain(plain, hp)
+        avg, m_avg = step_avg(avg, hp)
+        close(avg.params, plain.params, rtol=1e-6, atol=1e-7)
+        close(m_avg, m_plain, rtol=1e-5, atol=1e-6)
+        expected = jax.tree.map(lambda e, p: rho * e + (1 - rho) * p, expected, avg.params)
+        close(avg.average, expected, rtol=1e-5, atol=1e-7)
+    assert avg.policy is avg.average
+    moved = jax.tree.map(lambda a, p: float(jnp.max(jnp.abs(a - p))), avg.average, avg.params)
+    assert max(jax.tree.leaves(moved)) > 0  # the average lags the parameters
+    manager = checkpoint_manager(tmp_path / "ckpt")
+    save_checkpoint(manager, 3, avg)
+    step, restored = restore_latest(manager, init_runner(make_components(avg_cfg), jax.random.PRNGKey(1), hp))
+    assert step == 3
+    close(restored.average, avg.average, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("value", [1.0, -0.1, True, "0.9"])
+def test_parameter_average_is_checked(value):
+    with pytest.raises(ValueError, match="param_average"):
+        dataclasses.replace(TINY, param_average=value)
