@@ -173,14 +173,15 @@ def test_error_bounds_batch_equals_the_per_scenario_path(x64, n_stations):
         # a station on the emitter (a singular geometry) and one at the map centre (axis rule's guard)
         pts = pts.at[0, 0].set(world.emitter).at[1, 1].set(jnp.zeros(2))
         per = lambda s: error_bound(world.scenario(s))
-        ref, got = jax.vmap(per)(pts), error_bounds(world, pts)
+        # each side one jitted program per world (op by op, the per-scenario gradient took minutes)
+        ref, got = jax.jit(jax.vmap(per))(pts), error_bounds(world, pts)
         assert got.shape == (64,) and got.dtype == jnp.float64, name
         np.testing.assert_array_equal(np.isinf(got), np.isinf(ref), err_msg=name)
         fin = np.isfinite(np.asarray(ref))
         assert fin.sum() >= 60, name
         np.testing.assert_allclose(np.asarray(got)[fin], np.asarray(ref)[fin], rtol=1e-10, err_msg=name)
-        g_ref = jax.vmap(jax.grad(per))(pts)
-        g_got = jax.grad(lambda s: error_bounds(world, s).sum())(pts)
+        g_ref = jax.jit(jax.vmap(jax.grad(per)))(pts)
+        g_got = jax.jit(jax.grad(lambda s: error_bounds(world, s).sum()))(pts)
         assert np.all(np.isfinite(g_got)), name
         np.testing.assert_allclose(g_got, g_ref, rtol=1e-8, atol=1e-14, err_msg=name)
         # leading axes are kept
