@@ -106,6 +106,12 @@ class TrainConfig:
         (``RunnerState.policy``); training, its rollouts and the optimiser use the parameters
         themselves. An average over ~1 / (1 - rho) updates damps the update-to-update noise of
         the final policy.
+      lr_decay_start: fraction of ``n_updates`` after which the learning rate decays: the
+        update with 0-based index u uses ``HParams.lr`` times min(1, (n_updates - u) /
+        (n_updates - lr_decay_start * n_updates)), constant up to that point and then linear
+        towards 0 at the end of training (1.0: constant throughout, the default). The updates
+        before the decay are bit for bit those of the constant rate, so a run's early learning
+        (its time to quality) is unchanged and only its last stretch anneals.
     """
 
     env: EnvConfig = EnvConfig()
@@ -131,6 +137,7 @@ class TrainConfig:
     rule_prior: float = 0.0
     rule_imitation: float = 0.0
     param_average: float = 0.0
+    lr_decay_start: float = 1.0
 
     def __post_init__(self):
         def bad(field, msg):
@@ -175,6 +182,9 @@ class TrainConfig:
         if not (isinstance(self.param_average, (int, float)) and not isinstance(self.param_average, bool)
                 and 0.0 <= self.param_average < 1.0):
             bad("param_average", f"must be a number in [0, 1), got {self.param_average!r}")
+        if not (isinstance(self.lr_decay_start, (int, float)) and not isinstance(self.lr_decay_start, bool)
+                and 0.0 <= self.lr_decay_start <= 1.0):
+            bad("lr_decay_start", f"must be a number in [0, 1], got {self.lr_decay_start!r}")
         if self.random_worlds and self.env.n_emitters > 1:
             bad("random_worlds", f"draws maps with one emitter, got env.n_emitters = {self.env.n_emitters}")
 

@@ -113,8 +113,20 @@ def make_components(config: TrainConfig, mesh: Mesh | None = None) -> Components
     return Components(config=config, env=env, nets=nets, mesh=mesh)
 
 
-def make_optimizer(hp: HParams) -> optax.GradientTransformation:
-    return optax.chain(optax.clip_by_global_norm(hp.max_grad_norm), optax.adam(hp.lr, eps=1e-5))
+def make_optimizer(hp: HParams, lr_scale: Array | float = 1.0) -> optax.GradientTransformation:
+    """Global-norm clip then Adam at ``hp.lr * lr_scale`` (the scale of :func:`lr_factor`; the
+    optimiser's state does not depend on it)."""
+    return optax.chain(optax.clip_by_global_norm(hp.max_grad_norm), optax.adam(hp.lr * lr_scale, eps=1e-5))
+
+
+def lr_factor(config: TrainConfig, update: Array) -> Array | float:
+    """The learning rate's multiplier at the update with 0-based index ``update``
+    (``TrainConfig.lr_decay_start``): 1 up to ``lr_decay_start * n_updates``, then linear,
+    reaching 1 / (n_updates - start) at the last update (0 beyond it)."""
+    if config.lr_decay_start >= 1.0:
+        return 1.0
+    start = config.lr_decay_start * config.n_updates
+    return jnp.clip((config.n_updates - update) / (config.n_updates - start), 0.0, 1.0)
 
 
 # ---------------------------------------------------------------------------------------
@@ -360,15 +372,15 @@ def loss_fn(params, parts: Components, traj: Trajectory, targets: Targets, hp: H
 
 
 def gradient_step(parts: Components, params, opt_state, traj: Trajectory, targets: Targets, hp: HParams,
-                  idx: Array):
-    """One Adam step on the minibatch of episodes ``idx`` [B] of a rollout.
+                  idx: Array, lr_scale: Array | float = 1.0):
+    """One Adam step on the minibatch of episodes ``idx`` [B] of a rollout, at ``hp.lr * lr_scale``.
 
     Returns (params', opt_state', loss parts): the parts of :func:`loss_fn` as a dict.
     """
     take = lambda x: jnp.take(x, idx, axis=1)
     mtraj, mtargets = shard_episodes((jax.tree.map(take, traj), jax.tree.map(take, targets)), parts.mesh, axis=1)
     (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, parts, mtraj, mtargets, hp)
-    updates, opt_state = make_optimizer(hp).update(grads, opt_state, params)
+    updates, opt_state = make_optimizer(hp, lr_scale).update(grads, opt_state, params)
     return optax.apply_updates(params, updates), opt_state, aux
 
 
@@ -383,12 +395,13 @@ def update_step(parts: Components, runner: RunnerState, hp: HParams) -> Tuple[Ru
     traj = rollout(parts, runner.params, k_roll, n_envs=cfg.n_envs, mode=SAMPLE)
     targets = compute_targets(parts, runner.params, traj, hp)
     mb = cfg.n_envs // cfg.n_minibatches
+    lr_scale = lr_factor(cfg, runner.update)
 
     def epoch(carry, k):
         perm = jax.random.permutation(k, cfg.n_envs).reshape(cfg.n_minibatches, mb)
 
         def minibatch(carry, idx):
-            params, opt_state, aux = gradient_step(parts, *carry, traj, targets, hp, idx)
+            params, opt_state, aux = gradient_step(parts, *carry, traj, targets, hp, idx, lr_scale)
             return (params, opt_state), aux
 
         return jax.lax.scan(minibatch, carry, perm)

@@ -233,3 +233,40 @@ def test_parameter_average_is_the_exponential_moving_average_and_leaves_training
 def test_parameter_average_is_checked(value):
     with pytest.raises(ValueError, match="param_average"):
         dataclasses.replace(TINY, param_average=value)
+
+
+def test_learning_rate_decay_is_constant_then_linear_and_scales_the_adam_step():
+    """``lr_decay_start``: the factor is 1 up to the start, then linear to 1 / (N - start) at the
+    last update; the updates before the decay are the constant rate's, and an update in the
+    decay moves the parameters by exactly the factor times the constant rate's Adam step."""
+    from dpdjax.train import lr_factor
+    cfg10 = dataclasses.replace(TINY, n_updates=10, lr_decay_start=0.5)
+    np.testing.assert_allclose([float(lr_factor(cfg10, jnp.int32(u))) for u in range(12)],
+                               [1, 1, 1, 1, 1, 1, 0.8, 0.6, 0.4, 0.2, 0, 0], rtol=1e-6)
+    assert lr_factor(TINY, jnp.int32(5)) == 1.0  # the default: constant, no traced factor
+    # one Adam step per update, so the step taken is the rate times a function of the gradient
+    decay = dataclasses.replace(TINY, n_updates=4, n_minibatches=1, lr_decay_start=0.5)
+    const = dataclasses.replace(decay, lr_decay_start=1.0)
+    hp = HParams()
+    a = init_runner(make_components(decay), jax.random.PRNGKey(0), hp)
+    b = init_runner(make_components(const), jax.random.PRNGKey(0), hp)
+    step_a, step_b = make_chunk(decay, 1), make_chunk(const, 1)
+    for _ in range(3):  # updates 0, 1, 2: factor 1
+        a, _ = step_a(a, hp)
+        b, _ = step_b(b, hp)
+        jax.tree.map(lambda x, y: np.testing.assert_array_equal(x, y), a.params, b.params)
+    a4, _ = step_a(a, hp)  # update 3: factor (4 - 3) / (4 - 2) = 0.5
+    b4, _ = step_b(b, hp)
+    step = lambda new, old: jnp.concatenate([jnp.ravel(n - o) for n, o in
+                                             zip(jax.tree.leaves(new), jax.tree.leaves(old))])
+    da, db = step(a4.params, a.params), step(b4.params, b.params)
+    scale = max(1.0, max(float(jnp.max(jnp.abs(x))) for x in jax.tree.leaves(a.params)))
+    assert float(jnp.max(jnp.abs(db))) > 1e-4  # a real step, so the check below can fail
+    # equal up to the float32 rounding of params +- step (a few ulps of the largest parameter)
+    np.testing.assert_allclose(da, 0.5 * db, rtol=0, atol=4 * np.finfo(np.float32).eps * scale)
+
+
+@pytest.mark.parametrize("value", [1.5, -0.1, True, "0.5"])
+def test_learning_rate_decay_is_checked(value):
+    with pytest.raises(ValueError, match="lr_decay_start"):
+        dataclasses.replace(TINY, lr_decay_start=value)
