@@ -35,14 +35,16 @@ def greedy_bound(config, params) -> float:
     return float(np.asarray(greedy.bounds[-1]).mean())
 
 
-def screen_seed(seed: int, start: float, rho: float, branch: int, first_eval: int, every: int, log=print):
+def screen_seed(seed: int, start: float, rho: float, branch: int, first_eval: int, every: int,
+                branches=("constant", "decay"), log=print):
     base, hp = PRESETS["paper_fast"].config, PRESETS["paper_fast"].hparams
     decay = dataclasses.replace(base, lr_decay_start=start)
     runner = init_runner(make_components(base), jax.random.PRNGKey(seed), hp)
     one = {"constant": make_chunk(base, 1), "decay": make_chunk(decay, 1)}
+    one = {name: one[name] for name in branches}
     avg = runner.params
     for _ in range(branch):  # shared trunk: the decay starts at start * n_updates >= branch
-        runner, _ = one["constant"](runner, hp)
+        runner, _ = one[branches[0]](runner, hp)
         avg = optax.incremental_update(runner.params, avg, 1.0 - rho)
     out = {}
     for name, chunk in one.items():
@@ -66,6 +68,8 @@ def main(argv=None) -> int:
     p.add_argument("--branch", type=ranged(int, 1), default=200, help="updates of the shared trunk")
     p.add_argument("--from", dest="first_eval", type=ranged(int, 1), default=250)
     p.add_argument("--eval-every", type=ranged(int, 1), default=10)
+    p.add_argument("--branches", nargs="+", choices=("constant", "decay"), default=["constant", "decay"],
+                   help="the branches to train after the trunk")
     p.add_argument("--out", required=True)
     a = p.parse_args(argv)
     if a.branch > a.start * PRESETS["paper_fast"].config.n_updates:
@@ -77,7 +81,8 @@ def main(argv=None) -> int:
                   date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                   start=a.start, rho=a.rho, branch=a.branch, seeds={})
     for seed in a.seeds:
-        result["seeds"][str(seed)] = screen_seed(seed, a.start, a.rho, a.branch, a.first_eval, a.eval_every)
+        result["seeds"][str(seed)] = screen_seed(seed, a.start, a.rho, a.branch, a.first_eval, a.eval_every,
+                                                 tuple(a.branches))
         atomic_write_json(a.out, result)  # after every seed: a killed screen keeps what it did
     return 0
 

@@ -105,7 +105,8 @@ class EnvConfig:
         :func:`dpdjax.crlb.error_bound` of the true :class:`Scenario`; the reference) or
         "rational" (:func:`dpdjax.crlb.error_bounds` of the world and the stations: the same
         bound by per-station terms rational in the coordinates, equal to float32 rounding,
-        whose arithmetic vectorises over the episodes of a ``jax.vmap``; ~30x cheaper there).
+        whose arithmetic vectorises over the episodes of a ``jax.vmap``: 0.12 against 1.14 us an
+        episode at 1,024 episodes, 0.03 against 0.98 at 4,096, timed alone on the 2-core VM).
       materialize: compute the sampled statistic once, as the output of a loop
         (:func:`dpdjax.fusion.materialized`), so that XLA cannot recompute it inside each
         consumer, and store its mean and normal draws before they are combined
