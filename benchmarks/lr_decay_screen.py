@@ -63,8 +63,8 @@ def screen_seed(seed: int, start: float, rho: float, branch: int, first_eval: in
 def main(argv=None) -> int:
     p = OneLineParser(prog="python -m benchmarks.lr_decay_screen", description=__doc__.split("\n\n")[0])
     p.add_argument("--seeds", type=ranged(int, 0), nargs="+", default=[0, 1, 2, 3])
-    p.add_argument("--start", type=float, default=0.5, help="lr_decay_start of the decay branch")
-    p.add_argument("--rho", type=float, default=0.9, help="the average's decay")
+    p.add_argument("--start", type=ranged(float, 0.0, 1.0), default=0.5, help="lr_decay_start of the decay branch")
+    p.add_argument("--rho", type=ranged(float, 0.0, 0.999), default=0.9, help="the average's decay")
     p.add_argument("--branch", type=ranged(int, 1), default=200, help="updates of the shared trunk")
     p.add_argument("--from", dest="first_eval", type=ranged(int, 1), default=250)
     p.add_argument("--eval-every", type=ranged(int, 1), default=10)

@@ -258,14 +258,10 @@ PRESETS: Dict[str, Preset] = {p.name: p for p in (
 # bound by their GEMMs' arithmetic), and an update takes 0.4x the time (0.64 against 1.62 s
 # measured interleaved on the 2-core VM; the environment is then ~42% of it). The learning rate
 # was screened on seeds 0-2 (first greedy bound <= 2.939 m at updates 170, 130, 150 with 2e-3;
-# 120, 140, 120 with 3e-3; 4e-3 on seeds 0-1: 110, 140; docs/design.md section 7). Its last
-# 200 updates anneal the rate linearly towards 0 (lr_decay_start, which leaves the first 200, and
-# so the time to quality, as they were) and evaluations deploy the parameters' moving average
-# with rho = 0.9 (param_average): both lower the plateau the constant rate's update-to-update
-# noise holds the greedy bound on (README, "Time to quality", has the screens).
+# 120, 140, 120 with 3e-3; 4e-3 on seeds 0-1: 110, 140; docs/design.md section 7).
 PRESETS["paper_fast"] = Preset(
     "paper_fast", dataclasses.replace(_paper_config(), env=_paper_config().env.fast(), hidden=32, n_epochs=1,
-                                      n_minibatches=4, n_updates=400, lr_decay_start=0.5, param_average=0.9),
+                                      n_minibatches=4, n_updates=400),
     dataclasses.replace(_PAPER_HPARAMS, lr=3e-3),
     description="the paper's scenario trained for time to quality, ~5 minutes on 2 cores")
 

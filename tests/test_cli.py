@@ -164,6 +164,12 @@ SCRIPT_FLAGS = [
     ("benchmarks.time_to_quality", "--seeds", "-1", []),
     ("benchmarks.time_to_quality", "--eval-every", "0", []),
     ("benchmarks.time_to_quality", "--updates", "0", []),
+    ("benchmarks.lr_decay_screen", "--seeds", "-1", ["--out", "unused.json"]),
+    ("benchmarks.lr_decay_screen", "--branch", "0", ["--out", "unused.json"]),
+    ("benchmarks.lr_decay_screen", "--from", "0", ["--out", "unused.json"]),
+    ("benchmarks.lr_decay_screen", "--eval-every", "0", ["--out", "unused.json"]),
+    ("benchmarks.lr_decay_screen", "--start", "1.5", ["--out", "unused.json"]),
+    ("benchmarks.lr_decay_screen", "--rho", "-0.1", ["--out", "unused.json"]),
     ("benchmarks.sharding_speedup", "--devices", "0", []),
     ("benchmarks.sharding_speedup", "--updates", "0", []),
     ("benchmarks.train_throughput", "--updates", "0", []),
@@ -185,7 +191,8 @@ def test_experiment_and_benchmark_flags_are_range_checked(module, flag, value, b
         main(argv) if module.startswith("experiments") else main()
     assert e.value.code == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith(f"error: argument {flag}") and "must be an integer" in err and "\n" not in err, err
+    kind = "a number" if flag in ("--start", "--rho") else "an integer"  # the float flags
+    assert err.startswith(f"error: argument {flag}") and f"must be {kind}" in err and "\n" not in err, err
     assert not out.exists()
 
 
