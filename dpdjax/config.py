@@ -112,6 +112,10 @@ class TrainConfig:
         towards 0 at the end of training (1.0: constant throughout, the default). The updates
         before the decay are bit for bit those of the constant rate, so a run's early learning
         (its time to quality) is unchanged and only its last stretch anneals.
+      ent_decay_start: the same schedule for the entropy bonus: the update with 0-based index
+        u uses ``HParams.ent_coef`` times min(1, (n_updates - u) / (n_updates -
+        ent_decay_start * n_updates)), so the policy sharpens over the last stretch of training
+        once its exploration has done its work (1.0: constant throughout, the default).
     """
 
     env: EnvConfig = EnvConfig()
@@ -138,6 +142,7 @@ class TrainConfig:
     rule_imitation: float = 0.0
     param_average: float = 0.0
     lr_decay_start: float = 1.0
+    ent_decay_start: float = 1.0
 
     def __post_init__(self):
         def bad(field, msg):
@@ -182,9 +187,10 @@ class TrainConfig:
         if not (isinstance(self.param_average, (int, float)) and not isinstance(self.param_average, bool)
                 and 0.0 <= self.param_average < 1.0):
             bad("param_average", f"must be a number in [0, 1), got {self.param_average!r}")
-        if not (isinstance(self.lr_decay_start, (int, float)) and not isinstance(self.lr_decay_start, bool)
-                and 0.0 <= self.lr_decay_start <= 1.0):
-            bad("lr_decay_start", f"must be a number in [0, 1], got {self.lr_decay_start!r}")
+        for name in ("lr_decay_start", "ent_decay_start"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and 0.0 <= v <= 1.0):
+                bad(name, f"must be a number in [0, 1], got {v!r}")
         if self.random_worlds and self.env.n_emitters > 1:
             bad("random_worlds", f"draws maps with one emitter, got env.n_emitters = {self.env.n_emitters}")
 

@@ -119,14 +119,24 @@ def make_optimizer(hp: HParams, lr_scale: Array | float = 1.0) -> optax.Gradient
     return optax.chain(optax.clip_by_global_norm(hp.max_grad_norm), optax.adam(hp.lr * lr_scale, eps=1e-5))
 
 
-def lr_factor(config: TrainConfig, update: Array) -> Array | float:
-    """The learning rate's multiplier at the update with 0-based index ``update``
-    (``TrainConfig.lr_decay_start``): 1 up to ``lr_decay_start * n_updates``, then linear,
-    reaching 1 / (n_updates - start) at the last update (0 beyond it)."""
-    if config.lr_decay_start >= 1.0:
+def decay_factor(start_fraction: float, n_updates: int, update: Array) -> Array | float:
+    """A linear decay's multiplier at the update with 0-based index ``update``: 1 up to
+    ``start_fraction * n_updates``, then linear, reaching 1 / (n_updates - start) at the last
+    update (0 beyond it); the Python float 1.0 when ``start_fraction >= 1`` (no decay)."""
+    if start_fraction >= 1.0:
         return 1.0
-    start = config.lr_decay_start * config.n_updates
-    return jnp.clip((config.n_updates - update) / (config.n_updates - start), 0.0, 1.0)
+    start = start_fraction * n_updates
+    return jnp.clip((n_updates - update) / (n_updates - start), 0.0, 1.0)
+
+
+def lr_factor(config: TrainConfig, update: Array) -> Array | float:
+    """The learning rate's multiplier (``TrainConfig.lr_decay_start``; :func:`decay_factor`)."""
+    return decay_factor(config.lr_decay_start, config.n_updates, update)
+
+
+def ent_factor(config: TrainConfig, update: Array) -> Array | float:
+    """The entropy bonus's multiplier (``TrainConfig.ent_decay_start``; :func:`decay_factor`)."""
+    return decay_factor(config.ent_decay_start, config.n_updates, update)
 
 
 # ---------------------------------------------------------------------------------------
@@ -396,6 +406,8 @@ def update_step(parts: Components, runner: RunnerState, hp: HParams) -> Tuple[Ru
     targets = compute_targets(parts, runner.params, traj, hp)
     mb = cfg.n_envs // cfg.n_minibatches
     lr_scale = lr_factor(cfg, runner.update)
+    if cfg.ent_decay_start < 1.0:  # static: the programs without the decay are unchanged
+        hp = hp.replace(ent_coef=hp.ent_coef * ent_factor(cfg, runner.update))
 
     def epoch(carry, k):
         perm = jax.random.permutation(k, cfg.n_envs).reshape(cfg.n_minibatches, mb)

@@ -270,3 +270,37 @@ def test_learning_rate_decay_is_constant_then_linear_and_scales_the_adam_step():
 def test_learning_rate_decay_is_checked(value):
     with pytest.raises(ValueError, match="lr_decay_start"):
         dataclasses.replace(TINY, lr_decay_start=value)
+
+
+def test_entropy_decay_is_the_constant_bonus_scaled_by_the_schedule():
+    """``ent_decay_start``: the factor follows the learning rate's schedule; the updates before
+    the decay are the constant bonus's bit for bit, and an update in the decay is the constant
+    configuration's update at ``ent_coef`` times the factor (and differs from the undecayed one)."""
+    from dpdjax.train import ent_factor
+    cfg10 = dataclasses.replace(TINY, n_updates=10, ent_decay_start=0.5)
+    np.testing.assert_allclose([float(ent_factor(cfg10, jnp.int32(u))) for u in range(12)],
+                               [1, 1, 1, 1, 1, 1, 0.8, 0.6, 0.4, 0.2, 0, 0], rtol=1e-6)
+    assert ent_factor(TINY, jnp.int32(5)) == 1.0
+    decay = dataclasses.replace(TINY, n_updates=4, ent_decay_start=0.5)
+    const = dataclasses.replace(decay, ent_decay_start=1.0)
+    hp = HParams(ent_coef=5.0)  # a bonus that dominates the actor's gradient: halving it shows
+    a = init_runner(make_components(decay), jax.random.PRNGKey(0), hp)
+    b = init_runner(make_components(const), jax.random.PRNGKey(0), hp)
+    step_a, step_b = make_chunk(decay, 1), make_chunk(const, 1)
+    for _ in range(3):  # updates 0, 1, 2: factor 1
+        a, _ = step_a(a, hp)
+        b, _ = step_b(b, hp)
+        jax.tree.map(lambda x, y: np.testing.assert_array_equal(x, y), a.params, b.params)
+    a4, _ = step_a(a, hp)  # update 3: factor 0.5
+    half, _ = step_b(b, hp.replace(ent_coef=2.5))
+    full, _ = step_b(b, hp)
+    dist = lambda p, q: max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(jax.tree.leaves(p), jax.tree.leaves(q)))
+    tol = 4 * np.finfo(np.float32).eps * max(1.0, max(float(jnp.max(jnp.abs(x))) for x in jax.tree.leaves(b.params)))
+    assert dist(a4.params, half.params) <= tol
+    assert dist(a4.params, full.params) > 10 * tol  # the decay changed the update (by ~40 tol)
+
+
+@pytest.mark.parametrize("value", [1.5, -0.1, True, "0.5"])
+def test_entropy_decay_is_checked(value):
+    with pytest.raises(ValueError, match="ent_decay_start"):
+        dataclasses.replace(TINY, ent_decay_start=value)
