@@ -29,7 +29,10 @@ or below :data:`THRESHOLD_M`, 1.05 x the default map's gradient oracle (2.799 m)
 evaluation interval) to the summary, the comparisons of each configuration with the reference
 (``NAME_vs_reference``: Welch's test, seeds as the unit, where both sides have two seeds or
 more) and the plot. Writes ``OUT/time_to_quality.json`` (every curve point: update, training
-wall s, greedy final bound m, the training rollouts' final bound m) and ``OUT/time_to_quality.png``.
+wall s, greedy final bound m, the training rollouts' final bound m, the fraction of greedy
+episodes ending with two stations closer than ``CLUMP_M`` (sharing a gap of the ring) and the
+lowest over the episode's steps of the greedy bound's mean over episodes, which the final bound
+exceeds where stations drift off late in the episode) and ``OUT/time_to_quality.png``.
 """
 
 from __future__ import annotations
@@ -47,7 +50,7 @@ import numpy as np
 
 from dpdjax.cliutil import OneLineParser, ranged, run_command
 from dpdjax.config import PRESETS, HParams, TrainConfig
-from dpdjax.evaluation import evaluate
+from dpdjax.evaluation import CLUMP_M, evaluate, min_separation
 from dpdjax.plotting import new_figure
 from dpdjax.runio import atomic_write_json
 from dpdjax.train import init_runner, make_chunk, make_components
@@ -103,9 +106,13 @@ def curve(name: str, seed: int, eval_every: int, updates: int, preset: str, log=
         jax.block_until_ready(runner.params)
         wall += time.perf_counter() - t0
         greedy, _ = evaluate(config, runner.policy)
-        bound = float(np.asarray(greedy.bounds[-1]).mean())
+        bounds = np.asarray(greedy.bounds)  # [T, N]
+        bound = float(bounds[-1].mean())
+        sharing = float((min_separation(np.asarray(greedy.stations[-1])) < CLUMP_M).mean())
         points.append(dict(update=done, train_wall_s=wall, greedy_final_bound_m=bound,
-                           training_final_bound_m=float(np.asarray(metrics["final_bound"])[-1])))
+                           training_final_bound_m=float(np.asarray(metrics["final_bound"])[-1]),
+                           greedy_sharing_fraction=sharing,
+                           greedy_lowest_step_bound_m=float(bounds.mean(1).min())))
         log(f"  {name} seed {seed}: update {done:4d}  {wall:7.1f} s  greedy {bound:.3f} m")
     steps = updates * config.env_steps_per_update
     return dict(config=name, seed=seed, updates=updates, compile_s=compile_s, train_wall_s=wall, env_steps=steps,

@@ -270,6 +270,9 @@ def test_time_to_quality_curve_points(tmp_path):
     pts = run["points"]
     assert [p["update"] for p in pts] == [2, 4] and pts[0]["train_wall_s"] < pts[1]["train_wall_s"]
     assert all(np.isfinite(p["greedy_final_bound_m"]) for p in pts)
+    assert all(0.0 <= p["greedy_sharing_fraction"] <= 1.0 for p in pts)
+    # the lowest step's mean bound is a minimum over the steps, the last step among them
+    assert all(p["greedy_lowest_step_bound_m"] <= p["greedy_final_bound_m"] + 1e-6 for p in pts)
     assert (tmp_path / "time_to_quality.png").stat().st_size > 0
     fake = [dict(update=u, train_wall_s=float(u), greedy_final_bound_m=b) for u, b in ((1, 5.0), (2, 2.9), (3, 2.0))]
     assert ttq.first_reach(fake, 2.939) == dict(update=2, train_wall_s=2.0) and ttq.first_reach(fake, 1.0) is None
