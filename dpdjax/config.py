@@ -267,7 +267,7 @@ PRESETS: Dict[str, Preset] = {p.name: p for p in (
 # 120, 140, 120 with 3e-3; 4e-3 on seeds 0-1: 110, 140; docs/design.md section 7).
 PRESETS["paper_fast"] = Preset(
     "paper_fast", dataclasses.replace(_paper_config(), env=_paper_config().env.fast(), hidden=32, n_epochs=1,
-                                      n_minibatches=4, n_updates=400),
+                                      n_minibatches=4, n_updates=400, shaping="terminal_bonus"),
     dataclasses.replace(_PAPER_HPARAMS, lr=3e-3),
     description="the paper's scenario trained for time to quality, ~5 minutes on 2 cores")
 

@@ -287,7 +287,8 @@ def test_time_to_quality_successor_is_paper_fast():
     from dpdjax.config import PRESETS
     assert ttq.configuration("paper_fast") == (PRESETS["paper_fast"].config, PRESETS["paper_fast"].hparams)
     changes, hp_changes = ttq.successor_changes()
-    assert changes == dict(hidden=32, n_epochs=1, n_minibatches=4) and hp_changes == dict(lr=3e-3)
+    assert changes == dict(hidden=32, n_epochs=1, n_minibatches=4, shaping="terminal_bonus")
+    assert hp_changes == dict(lr=3e-3)
     assert PRESETS["paper_fast"].config == dataclasses.replace(
         PRESETS["paper"].config, env=PRESETS["paper"].config.env.fast(), n_updates=400, **changes)
     config, hp = ttq.configuration("paper_fast", "test")
