@@ -264,7 +264,11 @@ PRESETS: Dict[str, Preset] = {p.name: p for p in (
 # bound by their GEMMs' arithmetic), and an update takes 0.4x the time (0.64 against 1.62 s
 # measured interleaved on the 2-core VM; the environment is then ~42% of it). The learning rate
 # was screened on seeds 0-2 (first greedy bound <= 2.939 m at updates 170, 130, 150 with 2e-3;
-# 120, 140, 120 with 3e-3; 4e-3 on seeds 0-1: 110, 140; docs/design.md section 7).
+# 120, 140, 120 with 3e-3; 4e-3 on seeds 0-1: 110, 140; docs/design.md section 7). It trains on
+# the final bound's bonus (shaping "terminal_bonus"), the quantity its benchmark scores: under
+# exact shaping every step's bound counts, the last steps' moves weigh little, and the greedy
+# stations drift along the forbidden disc's edge over an episode's last ~30 steps
+# (docs/design.md section 6, "Potential-based shaping").
 PRESETS["paper_fast"] = Preset(
     "paper_fast", dataclasses.replace(_paper_config(), env=_paper_config().env.fast(), hidden=32, n_epochs=1,
                                       n_minibatches=4, n_updates=400, shaping="terminal_bonus"),
