@@ -14,7 +14,8 @@ Configurations:
   (:data:`dpdjax.env.FAST_KERNELS`: the same model to rounding, tested in
   ``tests/test_fast_kernels.py``);
 * ``paper_fast``: the user preset ``PRESETS["paper_fast"]`` (the fast environment, narrower
-  networks, one epoch in four minibatches, three times the learning rate, 400 updates); with
+  networks, one epoch in four minibatches, three times the learning rate, 400 updates, the
+  final bound's bonus ``shaping="terminal_bonus"``); with
   ``--quick``, the test preset with those changes (:func:`successor_changes`).
 
 Each configuration trains for its preset's updates unless ``--updates`` sets them for all.

@@ -170,6 +170,8 @@ SCRIPT_FLAGS = [
     ("benchmarks.lr_decay_screen", "--eval-every", "0", ["--out", "unused.json"]),
     ("benchmarks.lr_decay_screen", "--start", "1.5", ["--out", "unused.json"]),
     ("benchmarks.lr_decay_screen", "--rho", "-0.1", ["--out", "unused.json"]),
+    ("benchmarks.final_bound_anatomy", "--seed", "-1", ["--out", "unused.json"]),
+    ("benchmarks.final_bound_anatomy", "--updates", "5", ["--out", "unused.json"]),
     ("benchmarks.sharding_speedup", "--devices", "0", []),
     ("benchmarks.sharding_speedup", "--updates", "0", []),
     ("benchmarks.train_throughput", "--updates", "0", []),
