@@ -235,6 +235,20 @@ def test_parameter_average_is_checked(value):
         dataclasses.replace(TINY, param_average=value)
 
 
+def _decay_trunk(decay: TrainConfig, const: TrainConfig, hp: HParams):
+    """Both configurations from PRNGKey(0) through updates 0, 1, 2 (a decay from half of 4
+    updates has factor 1 there), checked bit-equal after each; returns the two runners and
+    their one-update chunks."""
+    a = init_runner(make_components(decay), jax.random.PRNGKey(0), hp)
+    b = init_runner(make_components(const), jax.random.PRNGKey(0), hp)
+    step_a, step_b = make_chunk(decay, 1), make_chunk(const, 1)
+    for _ in range(3):
+        a, _ = step_a(a, hp)
+        b, _ = step_b(b, hp)
+        jax.tree.map(lambda x, y: np.testing.assert_array_equal(x, y), a.params, b.params)
+    return a, b, step_a, step_b
+
+
 def test_learning_rate_decay_is_constant_then_linear_and_scales_the_adam_step():
     """``lr_decay_start``: the factor is 1 up to the start, then linear to 1 / (N - start) at the
     last update; the updates before the decay are the constant rate's, and an update in the
@@ -248,13 +262,7 @@ def test_learning_rate_decay_is_constant_then_linear_and_scales_the_adam_step():
     decay = dataclasses.replace(TINY, n_updates=4, n_minibatches=1, lr_decay_start=0.5)
     const = dataclasses.replace(decay, lr_decay_start=1.0)
     hp = HParams()
-    a = init_runner(make_components(decay), jax.random.PRNGKey(0), hp)
-    b = init_runner(make_components(const), jax.random.PRNGKey(0), hp)
-    step_a, step_b = make_chunk(decay, 1), make_chunk(const, 1)
-    for _ in range(3):  # updates 0, 1, 2: factor 1
-        a, _ = step_a(a, hp)
-        b, _ = step_b(b, hp)
-        jax.tree.map(lambda x, y: np.testing.assert_array_equal(x, y), a.params, b.params)
+    a, b, step_a, step_b = _decay_trunk(decay, const, hp)
     a4, _ = step_a(a, hp)  # update 3: factor (4 - 3) / (4 - 2) = 0.5
     b4, _ = step_b(b, hp)
     step = lambda new, old: jnp.concatenate([jnp.ravel(n - o) for n, o in
@@ -284,13 +292,7 @@ def test_entropy_decay_is_the_constant_bonus_scaled_by_the_schedule():
     decay = dataclasses.replace(TINY, n_updates=4, ent_decay_start=0.5)
     const = dataclasses.replace(decay, ent_decay_start=1.0)
     hp = HParams(ent_coef=5.0)  # a bonus that dominates the actor's gradient: halving it shows
-    a = init_runner(make_components(decay), jax.random.PRNGKey(0), hp)
-    b = init_runner(make_components(const), jax.random.PRNGKey(0), hp)
-    step_a, step_b = make_chunk(decay, 1), make_chunk(const, 1)
-    for _ in range(3):  # updates 0, 1, 2: factor 1
-        a, _ = step_a(a, hp)
-        b, _ = step_b(b, hp)
-        jax.tree.map(lambda x, y: np.testing.assert_array_equal(x, y), a.params, b.params)
+    a, b, step_a, step_b = _decay_trunk(decay, const, hp)
     a4, _ = step_a(a, hp)  # update 3: factor 0.5
     half, _ = step_b(b, hp.replace(ent_coef=2.5))
     full, _ = step_b(b, hp)
