@@ -9,7 +9,6 @@ which consumes the observations so that XLA cannot drop them as dead code.
 
 from __future__ import annotations
 
-import argparse
 import sys
 import functools
 import json

@@ -22,7 +22,7 @@ import numpy as np
 
 from dpdjax.cliutil import OneLineParser, ranged, run_command
 from dpdjax.config import PRESETS, SHAPINGS
-from dpdjax.evaluation import CLUMP_M, evaluate, min_separation
+from dpdjax.evaluation import clumped, evaluate
 from dpdjax.runio import atomic_write_json
 from dpdjax.train import init_runner, make_chunk, make_components
 
@@ -40,7 +40,7 @@ def anatomy(seed: int, updates: int, shaping: str) -> dict:
     greedy, _ = evaluate(config, runner.policy)
     bounds = np.asarray(greedy.bounds)  # [T, N] m
     stations = np.asarray(greedy.stations)  # [T, N, L, 2] m
-    sharing = min_separation(stations) < CLUMP_M  # [T, N]
+    sharing = clumped(stations)  # [T, N]
     final, share = bounds[-1], sharing[-1]
     return dict(seed=seed, updates=updates, shaping=shaping, episodes=int(final.shape[0]),
                 final_bound_m=float(final.mean()),

@@ -28,7 +28,7 @@ import optax
 
 from dpdjax.cliutil import OneLineParser, ranged, run_command
 from dpdjax.config import PRESETS
-from dpdjax.evaluation import CLUMP_M, evaluate, min_separation
+from dpdjax.evaluation import clumped, evaluate
 from dpdjax.runio import atomic_write_json
 from dpdjax.train import init_runner, make_chunk, make_components
 
@@ -39,8 +39,8 @@ BRANCHES = ("constant", "decay", "ent_decay", "both")
 def greedy_bound(config, params) -> tuple[float, float]:
     """The greedy policy's mean final bound (m) and fraction of episodes sharing a gap."""
     greedy, _ = evaluate(config, params)
-    clumped = min_separation(np.asarray(greedy.stations[-1])) < CLUMP_M
-    return float(np.asarray(greedy.bounds[-1]).mean()), float(clumped.mean())
+    sharing = clumped(np.asarray(greedy.stations[-1]))
+    return float(np.asarray(greedy.bounds[-1]).mean()), float(sharing.mean())
 
 
 def screen_seed(seed: int, start: float, rho: float, branch: int, first_eval: int, every: int,

@@ -59,7 +59,7 @@ import scipy
 
 from benchmarks import numpy_reference as ref
 from benchmarks.env_throughput import rollout_program
-from dpdjax.cliutil import OneLineParser, ranged, run_command
+from dpdjax.cliutil import OneLineParser, run_command
 from dpdjax.config import PRESETS, HParams, TrainConfig
 from dpdjax.crlb import crlb, error_bound, error_bounds
 from dpdjax.env import EnvConfig, EnvState, LocationEnv

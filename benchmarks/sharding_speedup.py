@@ -11,7 +11,6 @@ XLA keeps the cores busy with N independent shards; on GPUs it measures the scal
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess

@@ -51,7 +51,7 @@ import numpy as np
 
 from dpdjax.cliutil import OneLineParser, ranged, run_command
 from dpdjax.config import PRESETS, HParams, TrainConfig
-from dpdjax.evaluation import CLUMP_M, evaluate, min_separation
+from dpdjax.evaluation import clumped, evaluate
 from dpdjax.plotting import new_figure
 from dpdjax.runio import atomic_write_json
 from dpdjax.train import init_runner, make_chunk, make_components
@@ -109,7 +109,7 @@ def curve(name: str, seed: int, eval_every: int, updates: int, preset: str, log=
         greedy, _ = evaluate(config, runner.policy)
         bounds = np.asarray(greedy.bounds)  # [T, N]
         bound = float(bounds[-1].mean())
-        sharing = float((min_separation(np.asarray(greedy.stations[-1])) < CLUMP_M).mean())
+        sharing = float(clumped(np.asarray(greedy.stations[-1])).mean())
         points.append(dict(update=done, train_wall_s=wall, greedy_final_bound_m=bound,
                            training_final_bound_m=float(np.asarray(metrics["final_bound"])[-1]),
                            greedy_sharing_fraction=sharing,

@@ -119,7 +119,7 @@ def train_main(argv=None) -> int:
             summary = run(args, guard=guard)
         except Stopped as s:
             where = (f"latest checkpoint {s.checkpoint}; resume with: {resume_command(args)}" if s.checkpoint else
-                     f"no checkpoint was written; start again with the same command")
+                     "no checkpoint was written; start again with the same command")
             print(f"stopped by {signal_name(s.signum)} after update {s.update}: {where}", file=sys.stderr)
             return exit_status(s.signum)
         print(f"final bound {summary['final_bound_m']:.3f} m (random policy {summary['random_bound_m']:.3f} m, "

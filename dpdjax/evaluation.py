@@ -96,6 +96,12 @@ def min_separation(stations: np.ndarray) -> np.ndarray:
     return np.min(np.where(np.eye(L, dtype=bool), np.inf, d), axis=(-1, -2))
 
 
+def clumped(stations: np.ndarray) -> np.ndarray:
+    """Whether two stations of each geometry are closer than :data:`CLUMP_M` (on the paper's
+    map: two stations sharing one gap of the ring).  [..., L, 2] m -> [...] bool."""
+    return min_separation(stations) < CLUMP_M
+
+
 def summarize(greedy: Trajectory, random: Trajectory) -> dict:
     """The evaluation fields of ``summary.json`` from :func:`evaluate`'s two trajectories
     (host arrays or device arrays; greedy = the trained policy).

@@ -369,7 +369,6 @@ def tdoa_fix(stations: Array, delays: Array, delay_info: Array, *, period: float
     L = stations.shape[0]
     if L < 3:
         raise ValueError(f"stations: a 2-D TDOA fix needs at least 3 stations, got {L}")
-    dtype = stations.dtype
     others = np.array([i for i in range(L) if i != ref])
     var = 1.0 / delay_info
     q = SPEED_OF_LIGHT ** 2 * (var[ref] + jnp.diag(var[others]))

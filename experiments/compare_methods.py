@@ -35,7 +35,7 @@ import numpy as np
 
 from dpdjax.baselines.suite import SuiteResult, run_suite
 from dpdjax.cliutil import run_command
-from dpdjax.evaluation import CLUMP_M, heldout_worlds, min_separation, repeat_worlds
+from dpdjax.evaluation import CLUMP_M, clumped, heldout_worlds, repeat_worlds
 from dpdjax.plotting import new_figure
 from experiments import cli, stats
 from experiments.rollouts import default_worlds, evaluate_run
@@ -57,7 +57,7 @@ def agent_rows(preset, runs, worlds, n_maps):
             b = np.asarray(greedy.bounds[-1], np.float64).reshape(n_maps, -1)  # [maps, starts]
             per_seed.append(b)
             low.append(np.asarray(greedy.in_low_snr[-1], np.float64).reshape(n_maps, -1).mean(1))  # [maps]
-            shared.append((min_separation(np.asarray(greedy.stations[-1])) < CLUMP_M).mean())
+            shared.append(clumped(np.asarray(greedy.stations[-1])).mean())
             walls.append(dict(evaluate_compile=c_s, evaluate=r_s, train=r.train_wall_s))
             if not extra:
                 extra["random policy (same starts)"] = np.asarray(rand.bounds[-1], np.float64).reshape(n_maps, -1)
@@ -133,7 +133,7 @@ def summarise_static(name: str, res: SuiteResult, oracle_per_map: np.ndarray, he
     return dict(mean=float(per_world.mean()), std=float(values.std()), values=values.tolist(), std_over=what,
                 ratio_to_oracle=float(ratio),
                 bound_empirical_mean=float(res.bound_empirical.mean()),
-                shared_position=float((min_separation(res.stations) < CLUMP_M).mean()),
+                shared_position=float(clumped(res.stations).mean()),
                 in_low_snr=float(res.in_low_snr.mean()), wall_s=dict(compile=res.compile_s, run=res.run_s))
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dpdjax.cliutil import OneLineParser, ranged, run_command
+from dpdjax.cliutil import OneLineParser, run_command
 from dpdjax.evaluation import CLUMP_M, evaluate, min_separation
 from dpdjax.runio import atomic_write_json, atomic_write_text, read_run
 

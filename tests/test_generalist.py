@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dpdjax.baselines.adaptive import SearchConfig, init_search, ring_slots, search_step, sense_and_search
+from dpdjax.baselines.adaptive import SearchConfig, ring_slots, search_step, sense_and_search
 from dpdjax.baselines.gradient import analytic_optimum_bound
 from dpdjax.cli import evaluate_main
 from dpdjax.config import GENERAL_PRESETS, PRESETS, TrainConfig
@@ -86,7 +86,7 @@ def test_share_estimate_broadcasts_the_central_estimate():
     assert shared.central_obs_size == 3 * 9 + 2
     world = World.random(jax.random.PRNGKey(3), random_emitter=True)
     reset = lambda cfg: jax.jit(LocationEnv(cfg).reset)(jax.random.PRNGKey(1), EnvParams(world=world))
-    (o0, s0), (o1, s1) = reset(base), reset(shared)
+    (o0, _), (o1, s1) = reset(base), reset(shared)
     np.testing.assert_allclose(o1.agents[:, :7], o0.agents, rtol=1e-6)
     h = world.half_extent
     np.testing.assert_allclose(o1.agents[:, 7:], (s1.estimate - s1.stations) / h, rtol=1e-5, atol=1e-7)

@@ -92,9 +92,12 @@ def test_smoke_preset_learns(tmp_path):
 
 
 def test_min_separation_known_answer():
-    from dpdjax.evaluation import min_separation
+    from dpdjax.evaluation import CLUMP_M, clumped, min_separation
     st = np.array([[[0.0, 0.0], [3.0, 4.0], [10.0, 0.0]], [[0.0, 0.0], [0.0, 100.0], [100.0, 0.0]]])
     np.testing.assert_allclose(min_separation(st), [5.0, 100.0])
+    # clumped: two stations closer than CLUMP_M; the second geometry's pairs sit just outside it
+    far = np.array([[0.0, 0.0], [0.0, CLUMP_M * 1.01], [CLUMP_M * 1.01, 0.0]])
+    np.testing.assert_array_equal(clumped(np.stack([st[0], far])), [True, False])
 
 
 def test_cli_rejects_bad_input(tmp_path, capsys):
