@@ -72,7 +72,7 @@ import tempfile
 from dpdjax.baselines.gradient import optimize_geometry
 from dpdjax.cli import Args, run
 from dpdjax.config import PRESETS
-from dpdjax.evaluation import CLUMP_M, clumped, evaluate, summarize
+from dpdjax.evaluation import CLUMP_M, evaluate, min_separation, summarize
 from dpdjax.physics import World
 from dpdjax.plotting import plot_map
 from dpdjax.runio import load_run, metrics_arrays
@@ -208,7 +208,7 @@ show(fig)
 def lessons(stations):  # [..., L, 2] m -> (mean distance to the emitter m, clumped fraction, low-SNR fraction)
     stations = np.asarray(stations)
     dist = np.linalg.norm(stations - np.asarray(world.emitter), axis=-1).mean()
-    return dist, clumped(stations).mean(), np.asarray(world.in_low_snr(stations)).mean()
+    return dist, (min_separation(stations) < CLUMP_M).mean(), np.asarray(world.in_low_snr(stations)).mean()
 
 
 print(f"{'':26s} {'distance (m)':>12s} {'clumped':>8s} {'in low SNR':>10s}")
