@@ -293,6 +293,21 @@ GENERAL_PRESETS = {3: "general", 4: "general_l4", 5: "general_l5"}  # station co
 PRESETS.update({name: Preset(name, _general_config(L), _PAPER_HPARAMS,
                              description=f"{L} stations on maps never seen: random regions and emitter")
                 for L, name in GENERAL_PRESETS.items()})
+# The generalist trained the way paper_fast trains the paper's scenario: GRU / MLP width 32, one
+# epoch in four minibatches, three times the learning rate, and three times the updates (1,200),
+# with the parameters' moving average (rho 0.97) as the policy; about 2.5 times the updates per
+# second of general's learner.
+PRESETS["general_fast"] = Preset(
+    "general_fast", dataclasses.replace(PRESETS["general"].config, hidden=32, n_epochs=1, n_minibatches=4,
+                                        n_updates=1200, param_average=0.97),
+    dataclasses.replace(_PAPER_HPARAMS, lr=3e-3),
+    description="general with paper_fast's learner, 1,200 updates and the parameters' average as the policy")
+# The same with each station's memory of where it, and where any station, received best
+# (EnvConfig.snr_memory): what a search needs to come back to, from measured SNRs only.
+PRESETS["general_memory"] = Preset(
+    "general_memory", dataclasses.replace(PRESETS["general_fast"].config, env=dataclasses.replace(
+        PRESETS["general_fast"].config.env, snr_memory=True)), PRESETS["general_fast"].hparams,
+    description="general_fast with each station's memory of its best-received spot (EnvConfig.snr_memory)")
 # The generalist with the sense-and-search rule as one more action (EnvConfig.rule_action): each
 # station may do what the rule does, and sees the rule's proposed move; learning has to find
 # where to depart from it.

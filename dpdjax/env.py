@@ -20,7 +20,8 @@
   Options for maps never seen (the ``general`` presets): ``share_estimate`` broadcasts the
   central estimate to every station, ``measured_rise`` adds each station's measured noise rise,
   ``rule_action`` adds one action, "do what the sense-and-search rule does" (:mod:`dpdjax.rule`,
-  run on the observations), and the rule's proposed move to every station's features.
+  run on the observations), and the rule's proposed move to every station's features;
+  ``snr_memory`` adds where each station, and where any station, received best so far.
 * Location systems (``EnvConfig.system``, docs/design.md section 4b): "dpd" (the paper's: known
   waveform and transmit time), "dpd_unknown_t0" (a fresh unknown transmit time at every
   interception; the central station estimates position and t0 jointly) and "aoa" (bearings
@@ -65,6 +66,7 @@ Array = jax.Array
 N_AGENT_FEATURES = 7  # with one emitter: 5 + 2 per emitter (its SNR and bearing cosine)
 N_SHARED_FEATURES = 2  # per emitter: (estimate - station) / h with ``share_estimate``
 N_RULE_FEATURES = 2  # with ``rule_action``: the rule's proposed move / the longest move
+N_MEMORY_FEATURES = 6  # with ``snr_memory``: own and any station's best spot and SNR, relative
 # The environment's fast path: polynomial phase factors and the closed-form Newton step
 # (benchmarks/breakdown.py times each against the reference; tests/test_fast_kernels.py compares).
 FAST_KERNELS = dict(trig="polynomial", tracker_derivatives="horner", materialize=True, reset_search="horner",
@@ -138,6 +140,14 @@ class EnvConfig:
         ``EnvState.rule``); every station's features end with the rule's proposed move /
         max(distances) (two more features). A policy that always takes it is that baseline. One
         emitter only.
+      snr_memory: every station's features end with a memory of where it received best: the
+        position at which it measured its highest SNR so far in the episode, relative to where it
+        is now, (spot - station) / h, and that SNR minus its current one (dB / 20); then the same
+        for the highest SNR any station has measured so far (six more features; before the
+        rule's). Only measured SNRs and the stations' own positions enter
+        (``EnvState.best_snr``, ``EnvState.best_spot``); the received SNR grows with the
+        station's weight in the bound, so the memory points at the spots the bound favours
+        among those visited. One emitter only.
 
     ``EnvConfig().fast()`` is the same environment with the fast kernels
     (:data:`FAST_KERNELS`): the same model and observations to rounding, not the same bits.
@@ -162,6 +172,7 @@ class EnvConfig:
     n_emitters: int = 1
     emitter_reward: str = "mean"
     rule_action: bool = False
+    snr_memory: bool = False
     reset_search: str = "fft"
     bound_form: str = "scenario"
 
@@ -196,7 +207,7 @@ class EnvConfig:
         if not (isinstance(self.reset_refine, int) and self.reset_refine >= 0):
             bad("reset_refine", f"must be an integer >= 0, got {self.reset_refine!r}")
         systems.check_system(self.system)
-        for name in ("share_estimate", "measured_rise", "rule_action"):
+        for name in ("share_estimate", "measured_rise", "rule_action", "snr_memory"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, f"must be True or False, got {getattr(self, name)!r}")
         if not (isinstance(self.n_emitters, int) and not isinstance(self.n_emitters, bool) and self.n_emitters >= 1):
@@ -209,6 +220,8 @@ class EnvConfig:
             bad("measured_rise", f"is for one emitter, got n_emitters = {self.n_emitters}")
         if self.n_emitters > 1 and self.rule_action:
             bad("rule_action", f"is for one emitter, got n_emitters = {self.n_emitters}")
+        if self.n_emitters > 1 and self.snr_memory:
+            bad("snr_memory", f"is for one emitter, got n_emitters = {self.n_emitters}")
 
     def fast(self) -> "EnvConfig":
         """This configuration with the fast kernels (:data:`FAST_KERNELS`)."""
@@ -227,7 +240,8 @@ class EnvConfig:
     def agent_obs_size(self) -> int:
         H = self.n_emitters
         return (N_AGENT_FEATURES + 2 * (H - 1) + (N_SHARED_FEATURES * H if self.share_estimate else 0)
-                + int(self.measured_rise) + N_RULE_FEATURES * int(self.rule_action))
+                + int(self.measured_rise) + N_MEMORY_FEATURES * int(self.snr_memory)
+                + N_RULE_FEATURES * int(self.rule_action))
 
     @property
     def central_obs_size(self) -> int:
@@ -256,6 +270,8 @@ class EnvState:
       rule: with ``rule_action``: the sense-and-search rule's memory (None otherwise).
       rule_actions: [L] int32, with ``rule_action``: the moves the rule proposes for the next
         step (what the rule action does; None otherwise).
+      best_snr: [L] dB, with ``snr_memory``: each station's highest measured SNR so far;
+        best_spot: [L, 2] m, where it measured it (None otherwise).
     """
 
     stations: Array
@@ -265,6 +281,8 @@ class EnvState:
     clear_level: Array | None = None
     rule: SearchState | None = None
     rule_actions: Array | None = None
+    best_snr: Array | None = None
+    best_spot: Array | None = None
 
 
 @struct.dataclass
@@ -275,8 +293,10 @@ class Observation:
       agents: [L, F] per-station features: x/h, y/h (h = half extent), t/t_max, received SNR
         estimate (dB/20), direction-cosine estimate, cos and sin of the array axis; with
         ``share_estimate``, then (estimate - station) / h; with ``measured_rise``, then the
-        measured noise rise / 20; with ``rule_action``, then the rule's proposed move / the
-        longest move (F = 7 + 2 share_estimate + measured_rise + 2 rule_action). With H emitters
+        measured noise rise / 20; with ``snr_memory``, then (own best spot - station) / h, (own
+        best SNR - SNR) dB / 20, (any station's best spot - station) / h, (the best SNR - SNR)
+        dB / 20; with ``rule_action``, then the rule's proposed move / the longest move
+        (F = 7 + 2 share_estimate + measured_rise + 6 snr_memory + 2 rule_action). With H emitters
         the SNR and the direction cosine are per emitter (H columns each) and the shared
         estimates are 2H columns (F = 5 + 2H + 2H share_estimate).
       central: [L*F + 2H] the central station's input: all stations' features and the DPD
@@ -547,11 +567,25 @@ class LocationEnv:
         level = jnp.max(_corrected_snr(self._features(u, known, t, world), known, estimate))
         return level if previous is None else jnp.maximum(previous, level)
 
+    def snr_memory(self, u: Array, known: Scenario, t: Array, world: World,
+                   previous: Tuple[Array, Array] | None = None) -> Tuple[Array | None, Array | None]:
+        """With ``snr_memory``: each station's highest measured SNR so far [L] (dB) and where it
+        measured it [L, 2] (m), ``previous`` (None at reset) updated with this interception;
+        else (None, None)."""
+        if not self.config.snr_memory:
+            return None, None
+        snr_db = self._features(u, known, t, world)[:, 3] * 20.0
+        if previous is None:
+            return snr_db, known.stations
+        best, spot = previous
+        better = snr_db > best
+        return jnp.where(better, snr_db, best), jnp.where(better[:, None], known.stations, spot)
+
     def observe(self, u: Array, known: Scenario, t: Array, estimate: Array, world: World,
-                clear_level: Array | None = None) -> Observation:
+                clear_level: Array | None = None, memory: Tuple[Array, Array] | None = None) -> Observation:
         """The agents' observations from the intercepted data, the step and the central
         estimate; ``clear_level``: the previous :meth:`clear_level` (``measured_rise``; None at
-        reset)."""
+        reset); ``memory``: the previous :meth:`snr_memory` (``snr_memory``; None at reset)."""
         feats = self._features(u, known, t, world)
         extra = []
         if self.config.share_estimate:
@@ -561,6 +595,12 @@ class LocationEnv:
         if self.config.measured_rise:
             level = self.clear_level(u, known, t, estimate, world, clear_level)
             extra.append(((level - _corrected_snr(feats, known, estimate)) / 20.0)[:, None])
+        if self.config.snr_memory:
+            best, spot = self.snr_memory(u, known, t, world, memory)
+            h, snr_db = world.half_extent, feats[:, 3] * 20.0
+            g = jnp.argmax(best)
+            extra += [(spot - known.stations) / h, ((best - snr_db) / 20.0)[:, None],
+                      (spot[g] - known.stations) / h, ((best[g] - snr_db) / 20.0)[:, None]]
         if extra:
             feats = jnp.concatenate([feats, *extra], axis=-1)
         central = jnp.concatenate([feats.ravel(), estimate.ravel() / world.half_extent])
@@ -575,8 +615,10 @@ class LocationEnv:
         u, known = self.sense(k_sense, world, truth)
         estimate = self.locate(u, known, world)
         t = jnp.zeros((), jnp.int32)
+        best_snr, best_spot = self.snr_memory(u, known, t, world)
         state = EnvState(stations=stations, estimate=estimate, t=t, bound=self.true_bound(world, stations, truth),
-                         clear_level=self.clear_level(u, known, t, estimate, world))
+                         clear_level=self.clear_level(u, known, t, estimate, world), best_snr=best_snr,
+                         best_spot=best_spot)
         obs = self.observe(u, known, t, estimate, world)
         if self.config.rule_action:
             memory, obs, proposal = self.guide(init_search(self.config.n_stations), obs, world)
@@ -595,9 +637,12 @@ class LocationEnv:
         t = state.t + 1
         emitter_bounds = error_bounds_multi(truth) if self._multi else None  # [H] m, computed once
         bound = self.true_bound(world, stations, truth) if emitter_bounds is None else self.combine(emitter_bounds)
+        previous = None if state.best_snr is None else (state.best_snr, state.best_spot)
+        best_snr, best_spot = self.snr_memory(u, known, t, world, previous)
         new_state = EnvState(stations=stations, estimate=estimate, t=t, bound=bound,
-                             clear_level=self.clear_level(u, known, t, estimate, world, state.clear_level))
-        obs = self.observe(u, known, t, estimate, world, state.clear_level)
+                             clear_level=self.clear_level(u, known, t, estimate, world, state.clear_level),
+                             best_snr=best_snr, best_spot=best_spot)
+        obs = self.observe(u, known, t, estimate, world, state.clear_level, previous)
         if self.config.rule_action:
             memory, obs, proposal = self.guide(state.rule, obs, world)
             new_state = new_state.replace(rule=memory, rule_actions=proposal)

@@ -102,6 +102,16 @@ def clumped(stations: np.ndarray) -> np.ndarray:
     return min_separation(stations) < CLUMP_M
 
 
+def largest_bearing_gap(stations: np.ndarray, emitter: np.ndarray) -> np.ndarray:
+    """The largest angle between the bearings of two neighbouring stations seen from the
+    emitter: 360 / L degrees for stations evenly spread around it, 360 for stations on one
+    bearing. [..., L, 2] m, [..., 2] m -> [...] degrees."""
+    rel = np.asarray(stations, np.float64) - np.asarray(emitter, np.float64)[..., None, :]
+    bearing = np.sort(np.arctan2(rel[..., 1], rel[..., 0]), axis=-1)
+    wrapped = np.concatenate([bearing, bearing[..., :1] + 2 * np.pi], axis=-1)
+    return np.degrees(np.max(np.diff(wrapped, axis=-1), axis=-1))
+
+
 def summarize(greedy: Trajectory, random: Trajectory) -> dict:
     """The evaluation fields of ``summary.json`` from :func:`evaluate`'s two trajectories
     (host arrays or device arrays; greedy = the trained policy).

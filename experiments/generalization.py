@@ -20,8 +20,12 @@ Methods, all scored by the true map's bound after ``t_max`` steps:
   low-SNR regions), the circle rule.
 
 Per method: the mean final bound, the ratio to the per-map oracle (mean, standard error over
-maps, median, 90th percentile), the fraction of final stations in low-SNR regions, and the
-difference of its ratio to the agents' with messages paired by map (mean, standard error, p).
+maps, median, 90th percentile), the fraction of final stations in low-SNR regions, how it
+arranged them (the fraction of maps ending with two stations within ``CLUMP_M``, and the mean
+largest angle between neighbouring stations' bearings from the true emitter: 120 degrees for
+three stations evenly spread, towards 360 for stations on one side), the difference of its ratio
+to the agents' with messages paired by map (mean, standard error, p) and the fraction of maps
+on which its ratio is below theirs.
 Agents' numbers average the seeds on each map. Messages vs naive: Welch's test with seeds as
 the unit (each seed's mean ratio over the maps). The targets (mean ratio <= 1.10; below every
 baseline by more than twice the paired standard error) are evaluated in ``targets``.
@@ -53,7 +57,7 @@ from dpdjax.baselines.suite import SuiteBudget, SuiteResult
 from dpdjax.cliutil import run_command
 from dpdjax.config import config_to_dict
 from dpdjax.errors import UsageError
-from dpdjax.evaluation import ORACLE, heldout_worlds, run_sense_and_search
+from dpdjax.evaluation import CLUMP_M, ORACLE, clumped, heldout_worlds, largest_bearing_gap, run_sense_and_search
 from dpdjax.plotting import new_figure, plot_map
 from experiments import cli, stats
 from experiments.presets import ExperimentPreset
@@ -86,32 +90,52 @@ def suite_cached(preset: ExperimentPreset, maps, cache: Path) -> Dict[str, Suite
                         fast_compile=preset.fast_compile)
 
 
-def method_row(bounds: np.ndarray, oracle: np.ndarray, low: np.ndarray, reference=None) -> dict:
+def geometry(stations: np.ndarray, emitters: np.ndarray) -> tuple:
+    """Per map, how a method arranged its final stations [..., maps, L, 2] (m; leading axes,
+    e.g. seeds, are averaged): whether two stations ended within ``CLUMP_M`` of each other
+    [maps], and the largest angle between neighbouring stations' bearings from the true
+    emitter [maps] (degrees; 360 / L: evenly spread)."""
+    stations = np.asarray(stations, np.float64)
+    lead = stations.shape[:-3]
+    gap = largest_bearing_gap(stations, np.broadcast_to(emitters, lead + emitters.shape))
+    shared = clumped(stations).astype(np.float64)
+    return shared.reshape(-1, shared.shape[-1]).mean(0), gap.reshape(-1, gap.shape[-1]).mean(0)
+
+
+def method_row(bounds: np.ndarray, oracle: np.ndarray, low: np.ndarray, reference=None, shape=None) -> dict:
     """One method's statistics from its per-map final bounds [maps] (m), the oracle's [maps] and
     the per-map fraction of stations in low-SNR regions [maps]; ``reference``: the per-map
-    ratios to pair with (the agents with messages)."""
+    ratios to pair with (the agents with messages); ``shape``: :func:`geometry`'s per-map
+    (clumped, bearing gap)."""
     ratio = bounds / oracle
     row = dict(final_bound_m=float(bounds.mean()), final_bound_se_m=stats.standard_error(bounds),
                ratio_mean=float(ratio.mean()), ratio_se=stats.standard_error(ratio),
                ratio_median=float(np.median(ratio)), ratio_p90=float(np.percentile(ratio, 90)),
                in_low_snr=float(low.mean()), in_low_snr_se=stats.standard_error(low), n_maps=int(ratio.size),
                ratios=ratio.tolist())
+    if shape is not None:
+        row.update(clumped_fraction=float(shape[0].mean()), bearing_gap_deg=float(shape[1].mean()))
     if reference is not None:
         row["minus_agents_paired"] = stats.paired(ratio, reference)
+        row["maps_below_agents"] = float(np.mean(ratio < reference))
     return row
 
 
 def table(result: dict) -> str:
     rows = result["methods"]
     lines = ["| method | final bound (m) | ratio to oracle: mean ± s.e. | median | 90th pct | "
-             "stations in low-SNR | minus agents (paired by map) |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+             f"stations in low-SNR | two stations within {CLUMP_M:.0f} m | largest bearing gap (deg) | "
+             "minus agents (paired by map) | maps below agents |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    fmt = lambda r, k, spec: "" if k not in r else format(r[k], spec)
     for name, r in rows.items():
         d = r.get("minus_agents_paired")
         paired = "" if d is None else (f"{d['difference']:+.3f} ± {d['standard_error']:.3f}"
                                        + ("" if d["p"] is None else f" (p = {d['p']:.2g})"))
         lines.append(f"| {name} | {r['final_bound_m']:.3f} | {r['ratio_mean']:.3f} ± {r['ratio_se']:.3f} | "
-                     f"{r['ratio_median']:.3f} | {r['ratio_p90']:.3f} | {r['in_low_snr']:.3f} | {paired} |")
+                     f"{r['ratio_median']:.3f} | {r['ratio_p90']:.3f} | {r['in_low_snr']:.3f} | "
+                     f"{fmt(r, 'clumped_fraction', '.3f')} | {fmt(r, 'bearing_gap_deg', '.0f')} | {paired} | "
+                     f"{fmt(r, 'maps_below_agents', '.2f')} |")
     w, t = result["messages_vs_naive"], result["targets"]
     p = "n/a" if w["p"] is None else f"{w['p']:.3g}"
     lines += ["", f"{result['n_maps']} held-out maps (one episode each, {result['t_max']} steps, "
@@ -225,21 +249,25 @@ def main(argv=None) -> dict:
     key = jax.random.PRNGKey(train.eval_seed)
     suite = suite_cached(preset, maps, setup.cache)
     oracle = suite[ORACLE].bound_true.astype(np.float64)
-    per_map, low, per_seed_ratio, trajectories = {}, {}, {}, {}
+    emitters = np.asarray(maps.emitter, np.float64)  # [maps, 2] m
+    per_map, low, shape, per_seed_ratio, trajectories = {}, {}, {}, {}, {}
     for label, rs in runs.items():
-        finals, lows = [], []
+        finals, lows, finals_st = [], [], []
         for i, r in enumerate(rs):
             greedy, rand, _, _ = evaluate_run(preset, r, maps, key)
             finals.append(np.asarray(greedy.bounds[-1], np.float64))
             lows.append(np.asarray(greedy.in_low_snr[-1], np.float64).mean(-1))
+            finals_st.append(np.asarray(greedy.stations[-1]))
             if i == 0 and label == AGENTS:
                 trajectories[AGENTS] = np.asarray(greedy.stations)
                 per_map[RANDOM_POLICY] = np.asarray(rand.bounds[-1], np.float64)
                 low[RANDOM_POLICY] = np.asarray(rand.in_low_snr[-1], np.float64).mean(-1)
+                shape[RANDOM_POLICY] = geometry(np.asarray(rand.stations[-1]), emitters)
         finals = np.stack(finals)  # [seeds, maps]
         per_seed_ratio[label] = (finals / oracle).mean(1).tolist()
         per_map[label] = finals.mean(0)
         low[label] = np.mean(lows, 0)
+        shape[label] = geometry(np.stack(finals_st), emitters)
     compared = {}
     for d in setup.args.compare:
         r = load_trained(Path(d), "comm")
@@ -258,12 +286,14 @@ def main(argv=None) -> dict:
     per_map[SEARCH] = np.asarray(ss.bounds[-1], np.float64)
     low[SEARCH] = np.asarray(ss.in_low_snr[-1], np.float64).mean(-1)
     trajectories[SEARCH] = np.asarray(ss.stations)
+    shape[SEARCH] = geometry(np.asarray(ss.stations[-1]), emitters)
     for m in MODEL_METHODS:
         per_map[m] = suite[m].bound_true.astype(np.float64)
         low[m] = suite[m].in_low_snr.astype(np.float64).mean(-1)
+        shape[m] = geometry(suite[m].stations, emitters)
     order = [AGENTS, NAIVE, SEARCH, *MODEL_METHODS[1:], RANDOM_POLICY, ORACLE]
     ref = per_map[AGENTS] / oracle
-    methods = {m: method_row(per_map[m], oracle, low[m], None if m == AGENTS else ref) for m in order}
+    methods = {m: method_row(per_map[m], oracle, low[m], None if m == AGENTS else ref, shape[m]) for m in order}
     baselines = [m for m in order if m not in (AGENTS, ORACLE)]
     not_below = [m for m in baselines
                  if not -methods[m]["minus_agents_paired"]["difference"] < -2 * methods[m]["minus_agents_paired"]["standard_error"]]

@@ -153,6 +153,8 @@ SCRIPT_FLAGS = [
     ("experiments.fig6_episode", "--seed", "-3", ["--preset", "quick"]),
     ("experiments.fig7_geometry", "--seed", "99999999999999999999", ["--preset", "quick"]),
     ("experiments.ablation", "--seeds", "-2", []),
+    ("experiments.generalist_curves", "--every", "0", ["--preset", "quick", "--training", "general_quick"]),
+    ("experiments.generalist_curves", "--updates", "0", ["--preset", "quick", "--training", "general_quick"]),
     ("benchmarks.breakdown", "--n-envs", "0", []),
     ("benchmarks.breakdown", "--repeats", "-1", []),
     ("benchmarks.env_throughput", "--n-envs", "0", []),

@@ -123,6 +123,60 @@ def test_measured_rise_tracks_the_true_noise_rise():
     assert np.corrcoef(m, t)[0, 1] > 0.9 and abs((m - t).mean()) < 3.0
 
 
+def test_snr_memory_remembers_where_each_station_received_best():
+    """With snr_memory every station's features end with its best spot and SNR so far and the
+    best over all stations, relative to where it is: checked against a memory kept by hand
+    from the observed positions and SNRs along random walks; the moves, rewards and the other
+    features are those without the option; its errors name the field."""
+    base = dataclasses.replace(PRESETS["general"].config.env, t_max=12)
+    plain, memo = LocationEnv(base), LocationEnv(dataclasses.replace(base, snr_memory=True))
+    assert memo.config.agent_obs_size == base.agent_obs_size + 6
+    assert memo.config.central_obs_size == 3 * (base.agent_obs_size + 6) + 2
+    worlds = EnvParams(world=heldout_worlds(8, **PRESETS["general"].config.map_kwargs))
+
+    def walk(env):
+        @jax.jit
+        def run(key):
+            obs, state = jax.vmap(env.reset)(jax.random.split(key, 8), worlds)
+
+            def body(c, k):
+                obs, state = c
+                a = jax.random.randint(k, (8, 3), 0, env.config.n_actions)
+                obs2, state2, r, *_ = jax.vmap(env.step)(jax.random.split(k, 8), state, a, worlds)
+                return (obs2, state2), (obs2.agents, r, state2.stations)
+
+            return obs.agents, jax.lax.scan(body, (obs, state), jax.random.split(key, 11))[1]
+        return jax.device_get(run(jax.random.PRNGKey(5)))
+
+    (f0p, (fp, rp, sp)), (f0, (f, r, st)) = walk(plain), walk(memo)
+    np.testing.assert_array_equal(st, sp)
+    np.testing.assert_array_equal(r, rp)
+    F = base.agent_obs_size
+    np.testing.assert_allclose(f[..., :F], fp, rtol=1e-6, atol=1e-6)
+    feats = np.concatenate([f0[None], f], 0)  # [T+1, N, L, F+6]
+    h = float(np.asarray(worlds.world.half_extent))  # every held-out map has the same extent
+    snr = feats[..., 3] * 20.0
+    pos = feats[..., 0:2] * h
+    best, spot = snr[0], pos[0]
+    for t in range(feats.shape[0]):
+        better = snr[t] > best
+        best, spot = np.where(better, snr[t], best), np.where(better[..., None], pos[t], spot)
+        g = np.argmax(best, -1)  # [N]
+        gbest = np.take_along_axis(best, g[:, None], -1)  # [N, 1]
+        gspot = np.take_along_axis(spot, g[:, None, None], 1)  # [N, 1, 2]
+        m = feats[t, ..., F:]
+        np.testing.assert_allclose(m[..., 0:2] * h, spot - pos[t], atol=0.5)
+        np.testing.assert_allclose(m[..., 2] * 20.0, best - snr[t], atol=1e-3)
+        np.testing.assert_allclose(m[..., 3:5] * h, gspot - pos[t], atol=0.5)
+        np.testing.assert_allclose(m[..., 5] * 20.0, gbest - snr[t], atol=1e-3)
+    assert (feats[..., F + 2] >= -1e-6).all() and (feats[..., F + 5] >= feats[..., F + 2] - 1e-6).all()
+    assert (np.abs(feats[1:, ..., F:F + 2]).sum(-1) > 0).any()  # the walks moved off their best spots
+    with pytest.raises(ValueError, match="snr_memory"):
+        EnvConfig(snr_memory=1)
+    with pytest.raises(ValueError, match="snr_memory"):
+        EnvConfig(n_stations=4, n_emitters=2, snr_memory=True)
+
+
 # ---------------------------------------------------------------------------------------
 # SENSE AND SEARCH
 # ---------------------------------------------------------------------------------------

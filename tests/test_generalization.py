@@ -29,17 +29,22 @@ def test_quick_preset_scores_every_method_on_heldout_maps(tmp_path, cache):
         assert row["n_maps"] == n and ratios.shape == (n,) and np.all(ratios > 0), name
         assert abs(row["ratio_mean"] - ratios.mean()) < 1e-9 and row["ratio_median"] <= row["ratio_p90"] + 1e-12
         assert 0.0 <= row["in_low_snr"] <= 1.0
+        assert 0.0 <= row["clumped_fraction"] <= 1.0, name
+        assert 120.0 - 1e-6 <= row["bearing_gap_deg"] <= 360.0, name  # 3 stations: at least 360 / 3
         if name != g.AGENTS:  # paired by map: the mean difference is the difference of the means
             d = row["minus_agents_paired"]
             assert abs(d["difference"] - (row["ratio_mean"] - methods[g.AGENTS]["ratio_mean"])) < 1e-9
             assert d["n"] == n
+            below = np.mean(ratios < np.asarray(methods[g.AGENTS]["ratios"]))
+            assert row["maps_below_agents"] == below, name
+    assert "maps_below_agents" not in methods[g.AGENTS]
     w = r["messages_vs_naive"]
     assert w["n_a"] == 2 and w["n_b"] == 2  # seeds are the unit
     assert isinstance(r["targets"]["ratio_met"], bool) and isinstance(r["targets"]["below_every_baseline"], bool)
     saved = json.loads((tmp_path / "generalization.json").read_text())
     assert saved["heldout_map_seed"] == 777 and saved["methods"][g.SEARCH]["ratios"] == methods[g.SEARCH]["ratios"]
     md = (tmp_path / "generalization.md").read_text()
-    assert "Welch p" in md and "sense and search" in md
+    assert "Welch p" in md and "sense and search" in md and "largest bearing gap" in md
     for f in ("generalization.png", "generalization_maps.png"):
         assert (tmp_path / f).stat().st_size > 10_000
     assert list(cache.glob("suite-*.npz"))  # the baselines' cache
@@ -61,3 +66,41 @@ def test_compare_scores_other_runs_on_the_same_maps(tmp_path, cache):
     q = r["compared"]["groups"]["other"]["minus_search_paired"]  # the group against the rule, map by map
     ss = np.asarray(r["methods"][g.SEARCH]["ratios"])
     assert q["n"] == r["n_maps"] and np.isclose(q["difference"], np.mean(np.asarray(c["ratios"]) - ss))
+
+
+def test_generalist_curves_score_the_policy_as_it_trains(tmp_path, cache, capsys):
+    """experiments/generalist_curves.py: a generalist preset trained from its seed and scored on
+    the experiment's held-out maps after every chunk of updates, against the same oracle and
+    sense and search as the generalization table; a preset for other maps is refused."""
+    from dpdjax.cliutil import run_command
+    from dpdjax.config import PRESETS
+    from experiments import generalist_curves as gc
+    r = gc.main(["--preset", "quick", "--training", "general_quick", "--seeds", "0", "--every", "5",
+                 "--out", str(tmp_path), "--cache", str(cache)])
+    n = g.GENERALIZATION_PRESETS["quick"].n_static
+    (c,) = r["curves"]
+    assert [p["update"] for p in c["points"]] == [5, 10] and PRESETS["general_quick"].config.n_updates == 10
+    assert c["points"][0]["train_s"] < c["points"][1]["train_s"] == c["train_wall_s"]
+    last = c["points"][-1]["params"]  # general_quick keeps no moving average: the parameters are deployed
+    assert "average" not in c["points"][-1] and not r["summary"]["average"]
+    ratios, search = np.asarray(last["ratios"]), np.asarray(r["search_ratios"])
+    assert ratios.shape == search.shape == (n,) and np.all(ratios > 0)
+    assert np.isclose(last["minus_search_paired"]["difference"], (ratios - search).mean())
+    assert r["summary"]["ratio_mean"] == last["ratio_mean"] and r["summary"]["final_ratio_per_seed"] == [last["ratio_mean"]]
+    # the same oracle as the generalization table (one suite cache): that file's test scored it first
+    oracle = np.asarray(r["oracle_bound_m"])
+    assert oracle.shape == (n,) and np.all(oracle > 0)
+    assert 120.0 - 1e-6 <= last["bearing_gap_deg"] <= 360.0 and 0.0 <= last["clumped_fraction"] <= 1.0
+    assert (tmp_path / "generalist_curves_general_quick.png").stat().st_size > 10_000
+    assert "minus sense and search" in (tmp_path / "generalist_curves_general_quick.md").read_text()
+    # --merge: the same curves from the written file, nothing trained
+    m = gc.main(["--preset", "quick", "--training", "general_quick", "--out", str(tmp_path / "m"), "--cache", str(cache),
+                 "--merge", str(tmp_path / "generalist_curves_general_quick.json")])
+    assert m["curves"] == json.loads(json.dumps(r["curves"])) and m["summary"]["ratio_mean"] == r["summary"]["ratio_mean"]
+    assert m["seeds_used"] == [0]
+    # a training preset for other maps (the paper's map distribution without ring regions) is refused
+    assert PRESETS["paper_random"].config.map_kwargs != PRESETS["general_quick"].config.map_kwargs
+    capsys.readouterr()
+    assert run_command(gc.main, ["--preset", "quick", "--training", "paper_random", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: --training: paper_random") and "\n" not in err, err

@@ -100,6 +100,19 @@ def test_min_separation_known_answer():
     np.testing.assert_array_equal(clumped(np.stack([st[0], far])), [True, False])
 
 
+def test_largest_bearing_gap_known_answers():
+    from dpdjax.evaluation import largest_bearing_gap
+    emitter = np.array([100.0, -50.0])
+    ring = lambda deg: emitter + 1000.0 * np.stack([np.cos(np.radians(deg)), np.sin(np.radians(deg))], -1)
+    cases = {(0.0, 120.0, 240.0): 120.0, (10.0, 20.0, 30.0): 340.0, (170.0, -170.0, 0.0): 170.0,
+             (45.0, 45.0, 45.0): 360.0, (0.0, 90.0, 180.0, 270.0): 90.0}
+    for bearings, gap in cases.items():
+        np.testing.assert_allclose(largest_bearing_gap(ring(np.array(bearings)), emitter), gap, atol=1e-9)
+    # batched: a leading axis on both inputs
+    both = np.stack([ring(np.array([0.0, 120.0, 240.0])), ring(np.array([10.0, 20.0, 30.0]))])
+    np.testing.assert_allclose(largest_bearing_gap(both, np.stack([emitter, emitter])), [120.0, 340.0], atol=1e-9)
+
+
 def test_cli_rejects_bad_input(tmp_path, capsys):
     assert train_main(["--preset", "nope", "--out", str(tmp_path / "x")]) == 2
     assert train_main(["--preset", "smoke", "--out", str(tmp_path / "y"), "--resume"]) == 2

@@ -1,0 +1,212 @@
+"""Learning curves of a generalist preset on the held-out maps: how its greedy policy's ratio to
+the per-map oracle moves over training, against sense and search on the same maps.
+
+    python -m experiments.generalist_curves --training general_fast --out DIR [--seeds 0 1]
+        [--every 100] [--updates N] [--preset {quick,paper}] [--cache CACHE] [--merge JSON ...]
+
+Maps and methods are those of :mod:`experiments.generalization` (paper: its 256 held-out maps,
+key chain 777, the fixed evaluation starts and noise; the oracle by the same suite and budget,
+cached in CACHE; sense and search from the same starts). Each seed trains ``--training`` (a
+:data:`dpdjax.config.PRESETS` name on random maps with the experiment's station count) from
+``PRNGKey(seed)`` as ``python -m dpdjax.train`` does (the same initialisation, key chain and
+updates, in compiled chunks of gcd(``--every``, 10) updates instead of ``chunk_updates``).
+Every ``--every`` updates (and after the last) the greedy policy is scored on the maps: the parameters themselves and, where the preset keeps one
+(``TrainConfig.param_average``), their moving average, the policy a run deploys. Training time
+excludes the evaluations.
+
+Per point: the ratio to the oracle (mean, standard error over maps, median, 90th percentile),
+the difference to sense and search paired by map, the fraction of final stations in low-SNR
+regions, of maps ending with two stations within ``CLUMP_M``, and the mean largest bearing gap.
+Over seeds (the unit): each seed's final ratio (the deployed policy at the last update), their
+mean and standard error, and the seeds' mean ratio per map against sense and search, paired by
+map.
+
+``--merge JSON ...`` trains nothing: it combines the seeds of earlier outputs (e.g. one process
+per seed) into one table. Writes DIR/generalist_curves_<training>.{json,md,png}.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+
+import jax
+import numpy as np
+
+from dpdjax.cliutil import ranged, run_command
+from dpdjax.config import PRESETS, config_to_dict
+from dpdjax.env import EnvParams
+from dpdjax.errors import UsageError
+from dpdjax.evaluation import evaluate, heldout_worlds, run_sense_and_search
+from dpdjax.plotting import new_figure
+from dpdjax.train import init_runner, make_chunk, make_components
+from experiments import cli, stats
+from experiments.generalization import (GENERALIZATION_PRESETS, ORACLE, SEARCH, TARGET_RATIO, geometry,
+                                        suite_cached)
+
+NAME = "generalist_curves"
+
+
+def _extra(p):
+    p.add_argument("--training", required=True, choices=sorted(n for n, q in PRESETS.items() if q.config.random_worlds),
+                   help="the training preset (random maps)")
+    p.add_argument("--every", type=ranged(int, 1, None), default=100, help="updates between evaluations (>= 1)")
+    p.add_argument("--merge", nargs="+", default=[], metavar="JSON",
+                   help="no training: merge the curves of earlier outputs (one training preset, the same maps)")
+    p.add_argument("--updates", type=ranged(int, 1, None), default=None,
+                   help="train this many updates instead of the preset's (>= 1; a schedule over n_updates follows it)")
+
+
+def score(config, params, maps, key, oracle, search_ratio, emitters) -> dict:
+    """The greedy policy ``params`` on ``maps`` (one episode each): its ratio statistics."""
+    greedy, _ = jax.device_get(evaluate(config, params, EnvParams(world=maps), key))
+    ratio = np.asarray(greedy.bounds[-1], np.float64) / oracle
+    shared, gap = geometry(np.asarray(greedy.stations[-1]), emitters)
+    return dict(ratio_mean=float(ratio.mean()), ratio_se=stats.standard_error(ratio),
+                ratio_median=float(np.median(ratio)), ratio_p90=float(np.percentile(ratio, 90)),
+                minus_search_paired=stats.paired(ratio, search_ratio),
+                in_low_snr=float(np.asarray(greedy.in_low_snr[-1]).mean()),
+                clumped_fraction=float(shared.mean()), bearing_gap_deg=float(gap.mean()), ratios=ratio.tolist())
+
+
+def curve(name: str, seed: int, n_maps: int, every: int, maps, key, oracle, search_ratio, emitters,
+          updates: int | None = None) -> dict:
+    """Train preset ``name`` (``updates`` of them: default the preset's) from ``seed``, scoring
+    the policy every ``every`` updates."""
+    preset = PRESETS[name]
+    config = dataclasses.replace(preset.config, eval_episodes=n_maps,
+                                 n_updates=preset.config.n_updates if updates is None else updates)
+    hp = preset.hparams
+    runner = init_runner(make_components(config), jax.random.PRNGKey(seed), hp)
+    chunks = {}
+    points, train_s, size = [], 0.0, math.gcd(every, 10)
+    while int(runner.update) < config.n_updates:
+        n = min(size, config.n_updates - int(runner.update))
+        if n not in chunks:
+            chunks[n] = make_chunk(config, n).lower(runner, hp).compile()
+        t0 = time.perf_counter()
+        runner, metrics = chunks[n](runner, hp)
+        jax.block_until_ready(runner)
+        train_s += time.perf_counter() - t0
+        if int(runner.update) % every and int(runner.update) < config.n_updates:
+            continue
+        point = dict(update=int(runner.update), train_s=train_s,
+                     train_final_bound_m=float(np.mean(np.asarray(metrics["final_bound"]))),
+                     params=score(config, runner.params, maps, key, oracle, search_ratio, emitters))
+        if runner.average is not None:
+            point["average"] = score(config, runner.average, maps, key, oracle, search_ratio, emitters)
+        deployed = point.get("average", point["params"])
+        print(f"{name} seed {seed} update {point['update']} ({train_s:.0f} s): ratio {deployed['ratio_mean']:.3f} "
+              f"± {deployed['ratio_se']:.3f}, minus sense and search "
+              f"{deployed['minus_search_paired']['difference']:+.3f}", flush=True)
+        points.append(point)
+    return dict(seed=seed, points=points, train_wall_s=train_s)
+
+
+def merged(paths, training: str, oracle: np.ndarray) -> list:
+    """The curves of earlier outputs of this experiment (``--merge``): the same training preset
+    and the same maps (their oracle bounds), one entry per seed."""
+    curves = {}
+    for path in paths:
+        with open(path) as f:
+            r = json.load(f)
+        if r.get("experiment") != NAME or r.get("training") != training:
+            raise UsageError(f"--merge: {path} is not a {NAME} output of --training {training}")
+        if not np.allclose(r["oracle_bound_m"], oracle, rtol=1e-6):
+            raise UsageError(f"--merge: {path} was scored on other maps or another oracle")
+        for c in r["curves"]:
+            if c["seed"] in curves:
+                raise UsageError(f"--merge: seed {c['seed']} is in two of the files")
+            curves[c["seed"]] = c
+    return [curves[s] for s in sorted(curves)]
+
+
+def table(result: dict) -> str:
+    s = result["summary"]
+    lines = [f"| seed | updates | training (s) | ratio to oracle | median | 90th pct | minus {SEARCH} (paired) | "
+             "stations in low-SNR | two within 500 m | largest bearing gap (deg) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for c in result["curves"]:
+        p = c["points"][-1]
+        d = p.get("average", p["params"])
+        q = d["minus_search_paired"]
+        lines.append(f"| {c['seed']} | {p['update']} | {p['train_s']:.0f} | {d['ratio_mean']:.3f} ± {d['ratio_se']:.3f} | "
+                     f"{d['ratio_median']:.3f} | {d['ratio_p90']:.3f} | {q['difference']:+.3f} ± {q['standard_error']:.3f} | "
+                     f"{d['in_low_snr']:.3f} | {d['clumped_fraction']:.3f} | {d['bearing_gap_deg']:.0f} |")
+    q = s["minus_search_paired"]
+    policy = "the parameters' moving average" if s["average"] else "the parameters"
+    lines += ["", f"`{result['training']}` on {result['n_maps']} held-out maps, the deployed policy "
+              f"({policy}) after the last update; "
+              f"{SEARCH} {s['search_ratio_mean']:.3f} on the same maps.",
+              f"- over seeds (n = {s['n_seeds']}): final ratio {s['ratio_mean']:.3f} ± {s['ratio_se']:.3f}; "
+              f"the seeds' mean ratio per map minus {SEARCH}, paired by map, {q['difference']:+.3f} ± "
+              f"{q['standard_error']:.3f} (p = {'n/a' if q['p'] is None else format(q['p'], '.3g')}, {q['n']} maps)",
+              f"- target mean ratio <= {TARGET_RATIO}: {'met' if s['ratio_mean'] <= TARGET_RATIO else 'not met'}"]
+    return "\n".join(lines) + "\n"
+
+
+def plot(path, result: dict) -> None:
+    fig = new_figure(figsize=(8, 4.5))
+    ax = fig.subplots()
+    for i, c in enumerate(result["curves"]):
+        u = [p["update"] for p in c["points"]]
+        ax.plot(u, [p["params"]["ratio_mean"] for p in c["points"]], color=f"C{i}", lw=0.8, ls=":",
+                label=f"seed {c['seed']}: parameters")
+        if "average" in c["points"][0]:
+            ax.plot(u, [p["average"]["ratio_mean"] for p in c["points"]], color=f"C{i}", lw=1.5,
+                    label=f"seed {c['seed']}: moving average")
+    ax.axhline(result["summary"]["search_ratio_mean"], color="k", lw=1.0, label=SEARCH)
+    ax.axhline(TARGET_RATIO, color="C3", lw=0.8, ls="--", label=f"target {TARGET_RATIO}")
+    ax.set_xlabel("update")
+    ax.set_ylabel("greedy final bound / per-map oracle (mean)")
+    ax.set_title(f"{result['training']} on {result['n_maps']} held-out maps")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main(argv=None) -> dict:
+    setup = cli.parse(__doc__.split("\n\n")[0], argv, seeds=True, presets=GENERALIZATION_PRESETS, extra=_extra)
+    preset, out, args = setup.preset, setup.out, setup.args
+    training = PRESETS[args.training].config
+    if training.env.n_stations != preset.train.env.n_stations or training.map_kwargs != preset.train.map_kwargs:
+        raise UsageError(f"--training: {args.training} trains {training.env.n_stations} stations on "
+                         f"{training.map_kwargs}; the {preset.name} preset's maps are for "
+                         f"{preset.train.env.n_stations} stations on {preset.train.map_kwargs}")
+    t0 = time.perf_counter()
+    maps = heldout_worlds(preset.n_static, **preset.train.map_kwargs)
+    key = jax.random.PRNGKey(preset.train.eval_seed)
+    oracle = suite_cached(preset, maps, setup.cache)[ORACLE].bound_true.astype(np.float64)
+    ss = run_sense_and_search(preset.train, maps, key, fast_compile=preset.fast_compile)
+    search_ratio = np.asarray(ss.bounds[-1], np.float64) / oracle
+    emitters = np.asarray(maps.emitter, np.float64)
+    if args.merge:
+        curves = merged(args.merge, args.training, oracle)
+    else:
+        curves = [curve(args.training, s, preset.n_static, args.every, maps, key, oracle, search_ratio, emitters,
+                        args.updates) for s in setup.seeds]
+    finals = [c["points"][-1].get("average", c["points"][-1]["params"]) for c in curves]
+    per_map = np.mean([f["ratios"] for f in finals], axis=0)
+    summary = dict(n_seeds=len(curves), average=training.param_average > 0,
+                   final_ratio_per_seed=[f["ratio_mean"] for f in finals],
+                   ratio_mean=float(np.mean([f["ratio_mean"] for f in finals])),
+                   ratio_se=stats.standard_error([f["ratio_mean"] for f in finals]),
+                   search_ratio_mean=float(search_ratio.mean()),
+                   minus_search_paired=stats.paired(per_map, search_ratio))
+    result = dict(cli.meta(preset, experiment=NAME, seeds_used=[c["seed"] for c in curves]), training=args.training,
+                  training_config=config_to_dict(training),
+                  training_hparams=dataclasses.asdict(PRESETS[args.training].hparams),
+                  every=args.every, updates=args.updates, n_maps=preset.n_static, oracle_bound_m=oracle.tolist(),
+                  search_ratios=search_ratio.tolist(), curves=curves, summary=summary)
+    name = f"{NAME}_{args.training}"
+    plot(out / f"{name}.png", result)
+    result["wall_s"] = time.perf_counter() - t0
+    return cli.write_results(out, name, result, table(result), result["wall_s"])
+
+
+if __name__ == "__main__":
+    import sys
+    sys.exit(run_command(main))
