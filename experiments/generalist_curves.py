@@ -17,7 +17,8 @@ excludes the evaluations.
 Per point: the ratio to the oracle (mean, standard error over maps, median, 90th percentile),
 the difference to sense and search paired by map, the fraction of final stations in low-SNR
 regions, of maps ending with two stations within ``CLUMP_M``, and the mean largest bearing gap.
-Over seeds (the unit): each seed's final ratio (the deployed policy at the last update), their
+The oracle's and sense and search's arrangements on the same maps are recorded beside
+(``reference_geometry``). Over seeds (the unit): each seed's final ratio (the deployed policy at the last update), their
 mean and standard error, and the seeds' mean ratio per map against sense and search, paired by
 map.
 
@@ -143,6 +144,9 @@ def table(result: dict) -> str:
               f"- over seeds (n = {s['n_seeds']}): final ratio {s['ratio_mean']:.3f} ± {s['ratio_se']:.3f}; "
               f"the seeds' mean ratio per map minus {SEARCH}, paired by map, {q['difference']:+.3f} ± "
               f"{q['standard_error']:.3f} (p = {'n/a' if q['p'] is None else format(q['p'], '.3g')}, {q['n']} maps)",
+              *[f"- {label}: {g['in_low_snr']:.3f} of stations in low-SNR regions, two within 500 m on "
+                f"{g['clumped_fraction']:.3f} of the maps, largest bearing gap {g['bearing_gap_deg']:.0f} deg"
+                for label, g in result["reference_geometry"].items()],
               f"- target mean ratio <= {TARGET_RATIO}: {'met' if s['ratio_mean'] <= TARGET_RATIO else 'not met'}"]
     return "\n".join(lines) + "\n"
 
@@ -179,10 +183,16 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     maps = heldout_worlds(preset.n_static, **preset.train.map_kwargs)
     key = jax.random.PRNGKey(preset.train.eval_seed)
-    oracle = suite_cached(preset, maps, setup.cache)[ORACLE].bound_true.astype(np.float64)
+    best = suite_cached(preset, maps, setup.cache)[ORACLE]
+    oracle = best.bound_true.astype(np.float64)
     ss = run_sense_and_search(preset.train, maps, key, fast_compile=preset.fast_compile)
     search_ratio = np.asarray(ss.bounds[-1], np.float64) / oracle
     emitters = np.asarray(maps.emitter, np.float64)
+    reference = {}  # how the oracle and the rule arrange their stations on these maps
+    for label, stations, low in ((ORACLE, best.stations, best.in_low_snr), (SEARCH, ss.stations[-1], ss.in_low_snr[-1])):
+        shared, gap = geometry(np.asarray(stations), emitters)
+        reference[label] = dict(in_low_snr=float(np.asarray(low).mean()), clumped_fraction=float(shared.mean()),
+                                bearing_gap_deg=float(gap.mean()))
     if args.merge:
         curves = merged(args.merge, args.training, oracle)
     else:
@@ -200,7 +210,7 @@ def main(argv=None) -> dict:
                   training_config=config_to_dict(training),
                   training_hparams=dataclasses.asdict(PRESETS[args.training].hparams),
                   every=args.every, updates=args.updates, n_maps=preset.n_static, oracle_bound_m=oracle.tolist(),
-                  search_ratios=search_ratio.tolist(), curves=curves, summary=summary)
+                  search_ratios=search_ratio.tolist(), reference_geometry=reference, curves=curves, summary=summary)
     name = f"{NAME}_{args.training}"
     plot(out / f"{name}.png", result)
     result["wall_s"] = time.perf_counter() - t0

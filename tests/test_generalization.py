@@ -91,6 +91,8 @@ def test_generalist_curves_score_the_policy_as_it_trains(tmp_path, cache, capsys
     oracle = np.asarray(r["oracle_bound_m"])
     assert oracle.shape == (n,) and np.all(oracle > 0)
     assert 120.0 - 1e-6 <= last["bearing_gap_deg"] <= 360.0 and 0.0 <= last["clumped_fraction"] <= 1.0
+    assert set(r["reference_geometry"]) == {g.ORACLE, g.SEARCH}
+    assert all(120.0 - 1e-6 <= v["bearing_gap_deg"] <= 360.0 for v in r["reference_geometry"].values())
     assert (tmp_path / "generalist_curves_general_quick.png").stat().st_size > 10_000
     assert "minus sense and search" in (tmp_path / "generalist_curves_general_quick.md").read_text()
     # --merge: the same curves from the written file, nothing trained
