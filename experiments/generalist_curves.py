@@ -44,8 +44,8 @@ from dpdjax.evaluation import evaluate, heldout_worlds, run_sense_and_search
 from dpdjax.plotting import new_figure
 from dpdjax.train import init_runner, make_chunk, make_components
 from experiments import cli, stats
-from experiments.generalization import (GENERALIZATION_PRESETS, ORACLE, SEARCH, TARGET_RATIO, geometry,
-                                        suite_cached)
+from experiments.generalization import (GENERALIZATION_PRESETS, ORACLE, SEARCH, TARGET_RATIO, check_same_maps,
+                                        geometry, suite_cached)
 
 NAME = "generalist_curves"
 
@@ -175,11 +175,8 @@ def plot(path, result: dict) -> None:
 def main(argv=None) -> dict:
     setup = cli.parse(__doc__.split("\n\n")[0], argv, seeds=True, presets=GENERALIZATION_PRESETS, extra=_extra)
     preset, out, args = setup.preset, setup.out, setup.args
+    check_same_maps(preset, args.training)
     training = PRESETS[args.training].config
-    if training.env.n_stations != preset.train.env.n_stations or training.map_kwargs != preset.train.map_kwargs:
-        raise UsageError(f"--training: {args.training} trains {training.env.n_stations} stations on "
-                         f"{training.map_kwargs}; the {preset.name} preset's maps are for "
-                         f"{preset.train.env.n_stations} stations on {preset.train.map_kwargs}")
     t0 = time.perf_counter()
     maps = heldout_worlds(preset.n_static, **preset.train.map_kwargs)
     key = jax.random.PRNGKey(preset.train.eval_seed)

@@ -1,7 +1,7 @@
 """Generalization: trained agents and every baseline on held-out maps none of them trained on.
 
     python -m experiments.generalization --preset {quick,paper} --out DIR [--runs RUNS] [--cache CACHE]
-        [--seeds 0 1 2] [--compare RUN_DIR ...]
+        [--seeds 0 1 2] [--compare RUN_DIR ...] [--training PRESET]
 
 Maps: ``n_static`` held-out maps of the training preset's distribution (paper: 256 maps of the
 ``general`` preset, random low-SNR regions, three of them cutting the ring of best positions,
@@ -13,6 +13,8 @@ Methods, all scored by the true map's bound after ``t_max`` steps:
 * agents with messages and naive agents (paper: ``RUNS/general_{comm,naive}_s{seed}``, what
   ``python -m dpdjax.train --preset general [--no-comm]`` writes there; a missing one is
   trained; quick: the ``general_quick`` preset vmapped over seeds, cached), greedy;
+  ``--training PRESET`` trains them with another preset for the same maps instead (e.g.
+  ``general_fast``: ``RUNS/general_fast_{comm,naive}_s{seed}``);
 * sense and search (:mod:`dpdjax.baselines.adaptive`: the agents' observations, moves, step
   budget, starts and noise) and the uniform random policy (same starts and noise);
 * placements with a model of the map and the true emitter: the oracle (projected gradient on
@@ -55,7 +57,7 @@ import numpy as np
 
 from dpdjax.baselines.suite import SuiteBudget, SuiteResult
 from dpdjax.cliutil import run_command
-from dpdjax.config import config_to_dict
+from dpdjax.config import PRESETS, config_to_dict
 from dpdjax.errors import UsageError
 from dpdjax.evaluation import CLUMP_M, ORACLE, clumped, heldout_worlds, largest_bearing_gap, run_sense_and_search
 from dpdjax.plotting import new_figure, plot_map
@@ -78,6 +80,28 @@ GENERALIZATION_PRESETS: Dict[str, ExperimentPreset] = {p.name: p for p in (
     ExperimentPreset(name="paper", training="general", seeds=(0, 1, 2), fast_compile=False,
                      static=SuiteBudget(), n_static=256, starts_per_map=1, episodes=6, n_est=10, claim_ii_episodes=4, claim_ii_n_est=4),
 )}
+
+
+def check_same_maps(preset: ExperimentPreset, training: str, flag: str = "--training") -> None:
+    """Refuse (a UsageError naming ``flag``) a training preset that is not for ``preset``'s
+    held-out maps: random maps of the same distribution, the same station count."""
+    cfg = PRESETS[training].config
+    if not cfg.random_worlds or cfg.env.n_stations != preset.train.env.n_stations or cfg.map_kwargs != preset.train.map_kwargs:
+        raise UsageError(f"{flag}: {training} trains {cfg.env.n_stations} stations on "
+                         f"{cfg.map_kwargs if cfg.random_worlds else 'the default map'}; the {preset.name} preset's "
+                         f"maps are for {preset.train.env.n_stations} stations on {preset.train.map_kwargs}")
+
+
+def with_training(preset: ExperimentPreset, training: str | None) -> ExperimentPreset:
+    """``preset`` with its agents trained by the preset ``training`` (``--training``; None:
+    unchanged), which must be for the same maps (:func:`check_same_maps`)."""
+    if training is None:
+        return preset
+    check_same_maps(preset, training)
+    try:
+        return dataclasses.replace(preset, training=training)
+    except ValueError as e:
+        raise UsageError(f"--training: {e}") from None
 
 
 def suite_cached(preset: ExperimentPreset, maps, cache: Path) -> Dict[str, SuiteResult]:
@@ -238,10 +262,17 @@ def plot_maps(path: Path, maps, agents_st: np.ndarray, search_st: np.ndarray, or
     fig.savefig(path, dpi=100)
 
 
+def _extra(p):
+    p.add_argument("--training", default=None, choices=sorted(n for n, q in PRESETS.items() if q.config.random_worlds),
+                   help="train the agents with this preset instead (the same maps; run directories "
+                        "RUNS/<training>_{comm,naive}_s<seed>)")
+
+
 def main(argv=None) -> dict:
     setup = cli.parse(__doc__.split("\n\n")[0], argv, seeds=True, presets=GENERALIZATION_PRESETS,
-                      compare="other run directories to score on the same maps")
-    preset, out = setup.preset, setup.out
+                      compare="other run directories to score on the same maps", extra=_extra)
+    preset, out = with_training(setup.preset, setup.args.training), setup.out
+    setup = setup._replace(preset=preset)
     t0 = time.perf_counter()
     runs = {AGENTS: setup.trained("comm"), NAIVE: setup.trained("naive")}
     train = preset.train

@@ -106,3 +106,20 @@ def test_generalist_curves_score_the_policy_as_it_trains(tmp_path, cache, capsys
     assert run_command(gc.main, ["--preset", "quick", "--training", "paper_random", "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: --training: paper_random") and "\n" not in err, err
+
+
+def test_training_override_must_be_for_the_same_maps(tmp_path, capsys):
+    """--training: the agents of another preset for the same maps; a preset for other maps, or
+    one whose evaluation does not fit the experiment preset's maps, is a one-line error."""
+    from dpdjax.cliutil import run_command
+    from experiments import presets
+    assert g.with_training(g.GENERALIZATION_PRESETS["paper"], None) is g.GENERALIZATION_PRESETS["paper"]
+    fast = g.with_training(g.GENERALIZATION_PRESETS["paper"], "general_fast")
+    assert isinstance(fast, presets.ExperimentPreset) and fast.training == "general_fast" and fast.n_static == 256
+    for training, words in (("paper_random", "--training: paper_random trains 3 stations"),
+                            ("general_l4", "--training: general_l4 trains 4 stations"),
+                            ("general_fast", "--training: n_static * starts_per_map")):  # 256 episodes, 16 maps
+        capsys.readouterr()
+        assert run_command(g.main, ["--preset", "quick", "--training", training, "--out", str(tmp_path / training)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"error: {words}") and "\n" not in err, err
