@@ -2,7 +2,7 @@
 the per-map oracle moves over training, against sense and search on the same maps.
 
     python -m experiments.generalist_curves --training general_fast --out DIR [--seeds 0 1]
-        [--every 100] [--updates N] [--preset {quick,paper}] [--cache CACHE] [--merge JSON ...]
+        [--every 100] [--updates N] [--naive] [--preset {quick,paper}] [--cache CACHE] [--merge JSON ...]
 
 Maps and methods are those of :mod:`experiments.generalization` (paper: its 256 held-out maps,
 key chain 777, the fixed evaluation starts and noise; the oracle by the same suite and budget,
@@ -23,7 +23,8 @@ mean and standard error, and the seeds' mean ratio per map against sense and sea
 map.
 
 ``--merge JSON ...`` trains nothing: it combines the seeds of earlier outputs (e.g. one process
-per seed) into one table. Writes DIR/generalist_curves_<training>.{json,md,png}.
+per seed) into one table. ``--naive`` trains the naive agents (no message; ``python -m dpdjax.train --no-comm``). Writes
+DIR/generalist_curves_<training>[_naive].{json,md,png}.
 """
 
 from __future__ import annotations
@@ -54,6 +55,8 @@ def _extra(p):
     p.add_argument("--training", required=True, choices=sorted(n for n, q in PRESETS.items() if q.config.random_worlds),
                    help="the training preset (random maps)")
     p.add_argument("--every", type=ranged(int, 1, None), default=100, help="updates between evaluations (>= 1)")
+    p.add_argument("--naive", action="store_true",
+                   help="train the naive agents (the central station sends no message), as --no-comm does")
     p.add_argument("--merge", nargs="+", default=[], metavar="JSON",
                    help="no training: merge the curves of earlier outputs (one training preset, the same maps)")
     p.add_argument("--updates", type=ranged(int, 1, None), default=None,
@@ -73,11 +76,11 @@ def score(config, params, maps, key, oracle, search_ratio, emitters) -> dict:
 
 
 def curve(name: str, seed: int, n_maps: int, every: int, maps, key, oracle, search_ratio, emitters,
-          updates: int | None = None) -> dict:
-    """Train preset ``name`` (``updates`` of them: default the preset's) from ``seed``, scoring
-    the policy every ``every`` updates."""
+          updates: int | None = None, naive: bool = False) -> dict:
+    """Train preset ``name`` (``updates`` of them: default the preset's; ``naive``: without
+    messages) from ``seed``, scoring the policy every ``every`` updates."""
     preset = PRESETS[name]
-    config = dataclasses.replace(preset.config, eval_episodes=n_maps,
+    config = dataclasses.replace(preset.config, eval_episodes=n_maps, comm=preset.config.comm and not naive,
                                  n_updates=preset.config.n_updates if updates is None else updates)
     hp = preset.hparams
     runner = init_runner(make_components(config), jax.random.PRNGKey(seed), hp)
@@ -106,15 +109,16 @@ def curve(name: str, seed: int, n_maps: int, every: int, maps, key, oracle, sear
     return dict(seed=seed, points=points, train_wall_s=train_s)
 
 
-def merged(paths, training: str, oracle: np.ndarray) -> list:
+def merged(paths, training: str, oracle: np.ndarray, naive: bool) -> list:
     """The curves of earlier outputs of this experiment (``--merge``): the same training preset
-    and the same maps (their oracle bounds), one entry per seed."""
+    and variant (``naive``) and the same maps (their oracle bounds), one entry per seed."""
     curves = {}
     for path in paths:
         with open(path) as f:
             r = json.load(f)
-        if r.get("experiment") != NAME or r.get("training") != training:
-            raise UsageError(f"--merge: {path} is not a {NAME} output of --training {training}")
+        if r.get("experiment") != NAME or r.get("training") != training or r.get("naive", False) != naive:
+            raise UsageError(f"--merge: {path} is not a {NAME} output of --training {training}"
+                             f"{' --naive' if naive else ''}")
         if not np.allclose(r["oracle_bound_m"], oracle, rtol=1e-6):
             raise UsageError(f"--merge: {path} was scored on other maps or another oracle")
         for c in r["curves"]:
@@ -138,7 +142,8 @@ def table(result: dict) -> str:
                      f"{d['in_low_snr']:.3f} | {d['clumped_fraction']:.3f} | {d['bearing_gap_deg']:.0f} |")
     q = s["minus_search_paired"]
     policy = "the parameters' moving average" if s["average"] else "the parameters"
-    lines += ["", f"`{result['training']}` on {result['n_maps']} held-out maps, the deployed policy "
+    lines += ["", f"`{result['training']}`{' (naive agents)' if result['naive'] else ''} on {result['n_maps']} "
+              "held-out maps, the deployed policy "
               f"({policy}) after the last update; "
               f"{SEARCH} {s['search_ratio_mean']:.3f} on the same maps.",
               f"- over seeds (n = {s['n_seeds']}): final ratio {s['ratio_mean']:.3f} ± {s['ratio_se']:.3f}; "
@@ -191,10 +196,10 @@ def main(argv=None) -> dict:
         reference[label] = dict(in_low_snr=float(np.asarray(low).mean()), clumped_fraction=float(shared.mean()),
                                 bearing_gap_deg=float(gap.mean()))
     if args.merge:
-        curves = merged(args.merge, args.training, oracle)
+        curves = merged(args.merge, args.training, oracle, args.naive)
     else:
         curves = [curve(args.training, s, preset.n_static, args.every, maps, key, oracle, search_ratio, emitters,
-                        args.updates) for s in setup.seeds]
+                        args.updates, args.naive) for s in setup.seeds]
     finals = [c["points"][-1].get("average", c["points"][-1]["params"]) for c in curves]
     per_map = np.mean([f["ratios"] for f in finals], axis=0)
     summary = dict(n_seeds=len(curves), average=training.param_average > 0,
@@ -204,11 +209,12 @@ def main(argv=None) -> dict:
                    search_ratio_mean=float(search_ratio.mean()),
                    minus_search_paired=stats.paired(per_map, search_ratio))
     result = dict(cli.meta(preset, experiment=NAME, seeds_used=[c["seed"] for c in curves]), training=args.training,
+                  naive=args.naive,
                   training_config=config_to_dict(training),
                   training_hparams=dataclasses.asdict(PRESETS[args.training].hparams),
                   every=args.every, updates=args.updates, n_maps=preset.n_static, oracle_bound_m=oracle.tolist(),
                   search_ratios=search_ratio.tolist(), reference_geometry=reference, curves=curves, summary=summary)
-    name = f"{NAME}_{args.training}"
+    name = f"{NAME}_{args.training}" + ("_naive" if args.naive else "")
     plot(out / f"{name}.png", result)
     result["wall_s"] = time.perf_counter() - t0
     return cli.write_results(out, name, result, table(result), result["wall_s"])

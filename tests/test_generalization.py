@@ -99,7 +99,11 @@ def test_generalist_curves_score_the_policy_as_it_trains(tmp_path, cache, capsys
     m = gc.main(["--preset", "quick", "--training", "general_quick", "--out", str(tmp_path / "m"), "--cache", str(cache),
                  "--merge", str(tmp_path / "generalist_curves_general_quick.json")])
     assert m["curves"] == json.loads(json.dumps(r["curves"])) and m["summary"]["ratio_mean"] == r["summary"]["ratio_mean"]
-    assert m["seeds_used"] == [0]
+    assert m["seeds_used"] == [0] and not m["naive"]
+    capsys.readouterr()  # those were the agents with messages: not the naive agents' curves
+    assert run_command(gc.main, ["--preset", "quick", "--training", "general_quick", "--naive", "--out", str(tmp_path / "n"),
+                                 "--cache", str(cache), "--merge", str(tmp_path / "generalist_curves_general_quick.json")]) == 2
+    assert capsys.readouterr().err.strip().startswith("error: --merge:")
     # a training preset for other maps (the paper's map distribution without ring regions) is refused
     assert PRESETS["paper_random"].config.map_kwargs != PRESETS["general_quick"].config.map_kwargs
     capsys.readouterr()
