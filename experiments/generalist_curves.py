@@ -38,7 +38,7 @@ import jax
 import numpy as np
 
 from dpdjax.cliutil import ranged, run_command
-from dpdjax.config import PRESETS, config_to_dict
+from dpdjax.config import PRESETS, config_to_dict, hparams_to_dict
 from dpdjax.env import EnvParams
 from dpdjax.errors import UsageError
 from dpdjax.evaluation import evaluate, heldout_worlds, run_sense_and_search
@@ -211,7 +211,7 @@ def main(argv=None) -> dict:
     result = dict(cli.meta(preset, experiment=NAME, seeds_used=[c["seed"] for c in curves]), training=args.training,
                   naive=args.naive,
                   training_config=config_to_dict(training),
-                  training_hparams=dataclasses.asdict(PRESETS[args.training].hparams),
+                  training_hparams=hparams_to_dict(PRESETS[args.training].hparams),
                   every=args.every, updates=args.updates, n_maps=preset.n_static, oracle_bound_m=oracle.tolist(),
                   search_ratios=search_ratio.tolist(), reference_geometry=reference, curves=curves, summary=summary)
     name = f"{NAME}_{args.training}" + ("_naive" if args.naive else "")
