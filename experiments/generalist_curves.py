@@ -10,20 +10,21 @@ cached in CACHE; sense and search from the same starts). Each seed trains ``--tr
 :data:`dpdjax.config.PRESETS` name on random maps with the experiment's station count) from
 ``PRNGKey(seed)`` as ``python -m dpdjax.train`` does (the same initialisation, key chain and
 updates, in compiled chunks of gcd(``--every``, 10) updates instead of ``chunk_updates``).
-Every ``--every`` updates (and after the last) the greedy policy is scored on the maps: the parameters themselves and, where the preset keeps one
-(``TrainConfig.param_average``), their moving average, the policy a run deploys. Training time
-excludes the evaluations.
+Every ``--every`` updates (and after the last) the greedy policy is scored on the maps: the
+parameters themselves and, where the preset keeps one (``TrainConfig.param_average``), their
+moving average, the policy a run deploys. Training time excludes the evaluations.
 
 Per point: the ratio to the oracle (mean, standard error over maps, median, 90th percentile),
 the difference to sense and search paired by map, the fraction of final stations in low-SNR
 regions, of maps ending with two stations within ``CLUMP_M``, and the mean largest bearing gap.
 The oracle's and sense and search's arrangements on the same maps are recorded beside
-(``reference_geometry``). Over seeds (the unit): each seed's final ratio (the deployed policy at the last update), their
-mean and standard error, and the seeds' mean ratio per map against sense and search, paired by
-map.
+(``reference_geometry``). Over seeds (the unit): each seed's final ratio (the deployed policy
+at the last update), their mean and standard error, and the seeds' mean ratio per map against
+sense and search, paired by map.
 
-``--merge JSON ...`` trains nothing: it combines the seeds of earlier outputs (e.g. one process
-per seed) into one table. ``--naive`` trains the naive agents (no message; ``python -m dpdjax.train --no-comm``). Writes
+``--naive`` trains the naive agents (no message, as ``python -m dpdjax.train --no-comm``).
+``--merge JSON ...`` trains nothing: it combines the seeds of earlier outputs of the same
+training preset and variant (e.g. one process per seed) into one table. Writes
 DIR/generalist_curves_<training>[_naive].{json,md,png}.
 """
 
@@ -119,7 +120,7 @@ def merged(paths, training: str, oracle: np.ndarray, naive: bool) -> list:
         if r.get("experiment") != NAME or r.get("training") != training or r.get("naive", False) != naive:
             raise UsageError(f"--merge: {path} is not a {NAME} output of --training {training}"
                              f"{' --naive' if naive else ''}")
-        if not np.allclose(r["oracle_bound_m"], oracle, rtol=1e-6):
+        if not np.allclose(r["oracle_bound_m"], oracle, rtol=1e-4):  # float32 rounding of a recomputed suite
             raise UsageError(f"--merge: {path} was scored on other maps or another oracle")
         for c in r["curves"]:
             if c["seed"] in curves:
