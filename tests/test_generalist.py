@@ -79,6 +79,24 @@ def test_heldout_maps_are_not_training_maps():
     np.testing.assert_array_equal(again, held[:8])
 
 
+def _random_walk(env, worlds, n, steps, key, record):
+    """``n`` episodes of uniform random actions on ``worlds`` for ``steps`` steps, jitted: the
+    reset's observation and ``record(obs, state, reward)`` after each step, stacked over steps."""
+    @jax.jit
+    def run(key):
+        obs, state = jax.vmap(env.reset)(jax.random.split(key, n), worlds)
+
+        def body(c, k):
+            obs, state = c
+            a = jax.random.randint(k, (n, env.config.n_stations), 0, env.config.n_actions)
+            obs, state, r, *_ = jax.vmap(env.step)(jax.random.split(k, n), state, a, worlds)
+            return (obs, state), record(obs, state, r)
+
+        return obs, jax.lax.scan(body, (obs, state), jax.random.split(key, steps))[1]
+
+    return jax.device_get(run(key))
+
+
 def test_share_estimate_broadcasts_the_central_estimate():
     base = EnvConfig(t_max=4).fast()
     shared = dataclasses.replace(base, share_estimate=True)
@@ -103,20 +121,10 @@ def test_measured_rise_tracks_the_true_noise_rise():
     assert config.env.measured_rise and config.env.agent_obs_size == 10
     worlds = EnvParams(world=heldout_worlds(32, **config.map_kwargs))
 
-    @jax.jit
-    def walk(key):
-        obs, state = jax.vmap(env.reset)(jax.random.split(key, 32), worlds)
-
-        def body(c, k):
-            obs, state = c
-            a = jax.random.randint(k, (32, 3), 0, env.config.n_actions)
-            obs, state, *_ = jax.vmap(env.step)(jax.random.split(k, 32), state, a, worlds)
-            true = jax.vmap(lambda w, st: w.noise_db(st))(worlds.world, state.stations)
-            return (obs, state), (obs.agents[..., -1] * 20.0, true)
-
-        return obs.agents[..., -1] * 20.0, jax.lax.scan(body, (obs, state), jax.random.split(key, 30))[1]
-
-    first, (measured, true) = jax.device_get(walk(jax.random.PRNGKey(0)))
+    rise = lambda obs: obs.agents[..., -1] * 20.0
+    true_rise = lambda obs, state, r: (rise(obs), jax.vmap(lambda w, st: w.noise_db(st))(worlds.world, state.stations))
+    o0, (measured, true) = _random_walk(env, worlds, 32, 30, jax.random.PRNGKey(0), true_rise)
+    first = rise(o0)
     np.testing.assert_allclose(first.min(-1), 0.0, atol=1e-4)
     assert measured.min() >= -1e-4
     m, t = measured[10:].ravel(), true[10:].ravel()
@@ -134,21 +142,10 @@ def test_snr_memory_remembers_where_each_station_received_best():
     assert memo.config.central_obs_size == 3 * (base.agent_obs_size + 6) + 2
     worlds = EnvParams(world=heldout_worlds(8, **PRESETS["general"].config.map_kwargs))
 
-    def walk(env):
-        @jax.jit
-        def run(key):
-            obs, state = jax.vmap(env.reset)(jax.random.split(key, 8), worlds)
-
-            def body(c, k):
-                obs, state = c
-                a = jax.random.randint(k, (8, 3), 0, env.config.n_actions)
-                obs2, state2, r, *_ = jax.vmap(env.step)(jax.random.split(k, 8), state, a, worlds)
-                return (obs2, state2), (obs2.agents, r, state2.stations)
-
-            return obs.agents, jax.lax.scan(body, (obs, state), jax.random.split(key, 11))[1]
-        return jax.device_get(run(jax.random.PRNGKey(5)))
-
-    (f0p, (fp, rp, sp)), (f0, (f, r, st)) = walk(plain), walk(memo)
+    record = lambda obs, state, r: (obs.agents, r, state.stations)
+    (_, (fp, rp, sp)), (o0, (f, r, st)) = (_random_walk(e, worlds, 8, 11, jax.random.PRNGKey(5), record)
+                                           for e in (plain, memo))
+    f0 = o0.agents
     np.testing.assert_array_equal(st, sp)
     np.testing.assert_array_equal(r, rp)
     F = base.agent_obs_size
