@@ -116,6 +116,11 @@ class TrainConfig:
         u uses ``HParams.ent_coef`` times min(1, (n_updates - u) / (n_updates -
         ent_decay_start * n_updates)), so the policy sharpens over the last stretch of training
         once its exploration has done its work (1.0: constant throughout, the default).
+      critic_truth: the critic also reads truth features of each state (the bound's gradient
+        in each station's position, the bound, the true noise rise and its gradient, the
+        true emitter: :mod:`dpdjax.privileged`), an asymmetric actor-critic. Training only:
+        the actor, the encoder and every evaluation see the observations alone, and the
+        critic is not deployed (False: the critic sees what the actors see, the default).
     """
 
     env: EnvConfig = EnvConfig()
@@ -143,6 +148,7 @@ class TrainConfig:
     param_average: float = 0.0
     lr_decay_start: float = 1.0
     ent_decay_start: float = 1.0
+    critic_truth: bool = False
 
     def __post_init__(self):
         def bad(field, msg):
@@ -154,7 +160,7 @@ class TrainConfig:
                 bad(name, f"must be an integer >= 1, got {v!r}")
         if not (isinstance(self.eval_seed, int) and 0 <= self.eval_seed < 2 ** 32):
             bad("eval_seed", f"must be an integer in [0, 2^32), got {self.eval_seed!r}")
-        for name in ("comm", "random_worlds", "random_emitter", "vice_ids", "dueling"):
+        for name in ("comm", "random_worlds", "random_emitter", "vice_ids", "dueling", "critic_truth"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, f"must be True or False, got {getattr(self, name)!r}")
         if self.n_envs % self.n_minibatches:
@@ -302,6 +308,12 @@ PRESETS["general_fast"] = Preset(
                                         n_updates=1200, param_average=0.97),
     dataclasses.replace(_PAPER_HPARAMS, lr=3e-3),
     description="general with paper_fast's learner, 1,200 updates and the parameters' average as the policy")
+# The same learner with a critic that reads the truth while training (an asymmetric
+# actor-critic, dpdjax.privileged): the policy still sees the observations alone.
+PRESETS["general_truth"] = Preset(
+    "general_truth", dataclasses.replace(PRESETS["general_fast"].config, critic_truth=True),
+    PRESETS["general_fast"].hparams,
+    description="general_fast with a critic that reads the truth while training (critic_truth)")
 # The same with each station's memory of where it, and where any station, received best
 # (EnvConfig.snr_memory): what a search needs to come back to, from measured SNRs only.
 PRESETS["general_memory"] = Preset(

@@ -33,6 +33,7 @@ from jax.sharding import Mesh
 from dpdjax.agents.losses import counterfactual_advantage, lambda_returns, policy_loss, td_loss
 from dpdjax.agents.messaging import gaussian_kl, message_size, sample_message
 from dpdjax.agents.mixer import vdn_mix
+from dpdjax import privileged
 from dpdjax.agents.networks import AgentNetworks, make_networks
 from dpdjax.config import HParams, TrainConfig
 from dpdjax.env import EnvParams, LocationEnv, Observation
@@ -69,6 +70,8 @@ class Trajectory:
     prev_bounds: Array  # [T, N] m, before each step
     in_low_snr: Array  # [T, N, L] bool
     stations: Array  # [T, N, L, 2] m, after each step
+    truth: Array | None = None  # [T, N, L, F] the critic's truth features of obs's state
+    # (``TrainConfig.critic_truth``; :func:`dpdjax.privileged.critic_truth`), else None
 
 
 @struct.dataclass
@@ -168,6 +171,19 @@ def input_size(config: TrainConfig) -> int:
     return config.env.agent_obs_size + L + config.message_dim + config.env.central_obs_size
 
 
+def critic_input_size(config: TrainConfig) -> int:
+    """The critic's input width: the actors' (:func:`input_size`), plus the truth features
+    with ``critic_truth`` (:mod:`dpdjax.privileged`)."""
+    return input_size(config) + (privileged.SIZE if config.critic_truth else 0)
+
+
+def episode_truth(parts: Components, state, env_params: EnvParams) -> Array | None:
+    """The critic's truth features of a batch of states [N, L, F] (``critic_truth``), else None."""
+    if not parts.config.critic_truth:
+        return None
+    return jax.vmap(lambda world, st: privileged.critic_truth(parts.env, world, st))(env_params.world, state.stations)
+
+
 def init_carry(config: TrainConfig, n: int) -> Carry:
     L, H = config.env.n_stations, config.hidden
     return Carry(actor=jnp.zeros((n, L, H)), critic=jnp.zeros((n, L, H)), encoder=jnp.zeros((n, H)))
@@ -182,7 +198,7 @@ def init_params(parts: Components, key: Array):
     first = jnp.ones((1, L), bool)
     return {
         "actor": parts.nets.actor.init(k1, carry.actor, x, first),
-        "critic": parts.nets.critic.init(k2, carry.critic, x, first),
+        "critic": parts.nets.critic.init(k2, carry.critic, jnp.zeros((1, L, critic_input_size(cfg))), first),
         "encoder": parts.nets.encoder.init(k3, carry.encoder, jnp.zeros((1, cfg.env.central_obs_size)),
                                              jnp.ones((1,), bool)),
         "decoder": parts.nets.decoder.init(k4, jnp.zeros((1, cfg.message_dim + decoder_view_size(cfg) + L))),
@@ -190,9 +206,12 @@ def init_params(parts: Components, key: Array):
 
 
 def network_step(parts: Components, params, carry: Carry, obs: Observation, first: Array, eps: Array,
-                 *, with_critic: bool = True):
+                 *, with_critic: bool = True, truth: Array | None = None):
     """One time step of every network.  Returns (carry', logits [N,L,A], q [N,L,A] | None,
-    encoder_out [N, 2d], message [N, d])."""
+    encoder_out [N, 2d], message [N, d]).
+
+    ``truth`` [N, L, F]: the critic's truth features (``critic_truth``; the critic alone reads
+    them, appended to its input), else None."""
     nets = parts.nets
     h_enc, enc_out = nets.encoder.apply(params["encoder"], carry.encoder, obs.central, first)
     message = sample_message(enc_out, eps)
@@ -202,6 +221,10 @@ def network_step(parts: Components, params, carry: Carry, obs: Observation, firs
     first_l = jnp.broadcast_to(first[:, None], x.shape[:2])
     h_act, logits = nets.actor.apply(params["actor"], carry.actor, x_actor, first_l)
     if with_critic:
+        if parts.config.critic_truth:
+            if truth is None:
+                raise ValueError("truth: critic_truth=True needs the critic's truth features")
+            x = jnp.concatenate([x, truth.astype(x.dtype)], axis=-1)
         h_crit, q = nets.critic.apply(params["critic"], carry.critic, x, first_l)
     else:
         h_crit, q = carry.critic, None
@@ -215,12 +238,12 @@ def forward_sequence(parts: Components, params, traj: Trajectory, *, with_hidden
     n = traj.first.shape[1]
 
     def body(carry, inp):
-        obs, first, eps = inp
-        carry, logits, q, enc_out, message = network_step(parts, params, carry, obs, first, eps)
+        obs, first, eps, truth = inp
+        carry, logits, q, enc_out, message = network_step(parts, params, carry, obs, first, eps, truth=truth)
         out = (logits, q, enc_out, message) + ((carry.actor,) if with_hidden else ())
         return carry, out
 
-    _, out = jax.lax.scan(body, init_carry(parts.config, n), (traj.obs, traj.first, traj.eps))
+    _, out = jax.lax.scan(body, init_carry(parts.config, n), (traj.obs, traj.first, traj.eps, traj.truth))
     return out
 
 
@@ -282,7 +305,7 @@ def rollout(parts: Components, params, key: Array, *, n_envs: int, mode=SAMPLE,
                                                               env_params)
         step = Trajectory(obs=obs, first=first, eps=eps, actions=actions, log_probs=log_probs, rewards=reward,
                           dones=done, bounds=info["bound"], prev_bounds=state.bound, in_low_snr=info["in_low_snr"],
-                          stations=state2.stations)
+                          stations=state2.stations, truth=episode_truth(parts, state, env_params))
         return (carry, obs2, state2, jnp.zeros_like(first)), step
 
     init = (init_carry(cfg, n_envs), obs, state, jnp.ones((n_envs,), bool))
