@@ -308,6 +308,11 @@ PRESETS["general_fast"] = Preset(
                                         n_updates=1200, param_average=0.97),
     dataclasses.replace(_PAPER_HPARAMS, lr=3e-3),
     description="general with paper_fast's learner, 1,200 updates and the parameters' average as the policy")
+# The same, trained twice as long: general_fast's curves were still falling at update 1,200
+# (seed 0: 1.163 there, 1.129 at 1,800), and 2,400 updates fit the 30-minute budget alone.
+PRESETS["general_long"] = Preset(
+    "general_long", dataclasses.replace(PRESETS["general_fast"].config, n_updates=2400),
+    PRESETS["general_fast"].hparams, description="general_fast trained for 2,400 updates")
 # The same learner with a critic that reads the truth while training (an asymmetric
 # actor-critic, dpdjax.privileged): the policy still sees the observations alone.
 PRESETS["general_truth"] = Preset(
