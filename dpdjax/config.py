@@ -313,6 +313,14 @@ PRESETS["general_fast"] = Preset(
 PRESETS["general_long"] = Preset(
     "general_long", dataclasses.replace(PRESETS["general_fast"].config, n_updates=2400),
     PRESETS["general_fast"].hparams, description="general_fast trained for 2,400 updates")
+# The same trained on the final bound's bonus (shaping "terminal_bonus", as paper_fast): under
+# exact shaping general_fast's greedy geometry is best near step 25 and degrades to the end
+# (held-out ratio 1.119 at step 25, 1.163 at step 100, seed 0), its stations pushing
+# inwards on the forbidden disc's edge and sliding along it; the bonus weighs the final
+# bound 1 / (1 - gamma) = 20 times at the last step.
+PRESETS["general_final"] = Preset(
+    "general_final", dataclasses.replace(PRESETS["general_fast"].config, shaping="terminal_bonus"),
+    PRESETS["general_fast"].hparams, description="general_fast trained on the final bound's bonus (terminal_bonus)")
 # The same learner with a critic that reads the truth while training (an asymmetric
 # actor-critic, dpdjax.privileged): the policy still sees the observations alone.
 PRESETS["general_truth"] = Preset(

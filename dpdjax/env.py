@@ -73,6 +73,7 @@ FAST_KERNELS = dict(trig="polynomial", tracker_derivatives="horner", materialize
                     bound_form="rational")
 RESET_SEARCHES = ("fft", "horner")  # how the reset's grid search evaluates eq. 14 (dpdjax.estimator.COST_METHODS)
 BOUND_FORMS = ("scenario", "rational")  # how the reward's bound is computed (EnvConfig.bound_form)
+DISC_MOVES = ("project", "stop", "block")  # a move into a forbidden disc (EnvConfig.disc_moves)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,6 +149,13 @@ class EnvConfig:
         (``EnvState.best_snr``, ``EnvState.best_spot``); the received SNR grows with the
         station's weight in the bound, so the memory points at the spots the bound favours
         among those visited. One emitter only.
+      disc_moves: what a move that would end inside an emitter's forbidden disc does:
+        "project" (the default) ends it at the nearest feasible point, on the disc's edge, so a
+        push towards the emitter from the edge slides the station along it by the move's
+        tangential part; "stop" ends it where its straight path first meets the disc's edge (a
+        push towards the emitter from the edge leaves the station where it is, an approach
+        stops on the edge where it arrives); "block" refuses it (the station stays where it
+        was). Moves that end outside every disc go in every mode; then each is clipped to the map.
 
     ``EnvConfig().fast()`` is the same environment with the fast kernels
     (:data:`FAST_KERNELS`): the same model and observations to rounding, not the same bits.
@@ -175,6 +183,7 @@ class EnvConfig:
     snr_memory: bool = False
     reset_search: str = "fft"
     bound_form: str = "scenario"
+    disc_moves: str = "project"
 
     def __post_init__(self):
         def bad(field, msg):
@@ -204,6 +213,8 @@ class EnvConfig:
             bad("reset_search", f"must be one of {RESET_SEARCHES}, got {self.reset_search!r}")
         if self.bound_form not in BOUND_FORMS:
             bad("bound_form", f"must be one of {BOUND_FORMS}, got {self.bound_form!r}")
+        if self.disc_moves not in DISC_MOVES:
+            bad("disc_moves", f"must be one of {DISC_MOVES}, got {self.disc_moves!r}")
         if not (isinstance(self.reset_refine, int) and self.reset_refine >= 0):
             bad("reset_refine", f"must be an integer >= 0, got {self.reset_refine!r}")
         systems.check_system(self.system)
@@ -315,6 +326,29 @@ def action_displacements(config: EnvConfig) -> Array:
     dist = jnp.asarray(config.distances)
     moves = (dist[:, None, None] * unit[None]).reshape(-1, 2)  # [len(dist) * D, 2]
     return jnp.concatenate([jnp.zeros((1, 2)), moves], 0)
+
+
+def stop_at_discs(stations: Array, step: Array, world: World) -> Array:
+    """Where moves from stations [L, 2] by ``step`` [L, 2] (m) end when each stops at the first
+    point of its straight path on a forbidden disc's edge (``disc_moves="stop"``).  [L, 2] m.
+
+    Only moves whose end lies inside a disc are shortened: to s* step, s* the smaller root
+    in [0, 1] of |p + s step - c|^2 = r^2 (clipped at 0 for a station already on the edge,
+    so a push inwards from the edge leaves it in place), and kept a hair outside, as
+    :meth:`~dpdjax.physics.World.project` does.
+    """
+    r_min = world.forbidden_radius
+    end = stations + step
+    for centre in world.emitters:
+        rel = stations - centre
+        a = jnp.maximum(jnp.sum(step * step, -1), 1e-12)
+        b = jnp.sum(rel * step, -1)
+        c = jnp.sum(rel * rel, -1) - r_min ** 2
+        s_hit = jnp.clip((-b - jnp.sqrt(jnp.maximum(b * b - a * c, 0.0))) / a, 0.0, 1.0)
+        inside = jnp.sum((end - centre) ** 2, -1) < r_min ** 2
+        stop = stations + (s_hit * (1.0 - 1e-6))[:, None] * step
+        end = jnp.where(inside[:, None], stop, end)
+    return end
 
 
 def known_scenario(world: World, stations: Array, noise_hat: Array, unknown: float = float("nan")) -> Scenario:
@@ -444,8 +478,16 @@ class LocationEnv:
         return (known_multi_scenario if self._multi else known_scenario)(world, stations, noise_hat)
 
     def move(self, stations: Array, actions: Array, world: World) -> Array:
-        """Apply discrete move actions [L] int to stations [L, 2]; end positions made feasible."""
-        return world.project(stations + self._moves[actions].astype(stations.dtype))
+        """Apply discrete move actions [L] int to stations [L, 2]; end positions made feasible
+        (``disc_moves``: a move into a forbidden disc projected onto its edge, or refused)."""
+        step = self._moves[actions].astype(stations.dtype)
+        target = stations + step
+        if self.config.disc_moves == "block":
+            into_disc = ~world.feasible(jnp.clip(target, -world.half_extent, world.half_extent))
+            target = jnp.where(into_disc[..., None], stations, target)
+        elif self.config.disc_moves == "stop":
+            target = stop_at_discs(stations, step, world)
+        return world.project(target)
 
     @property
     def rule_index(self) -> int:

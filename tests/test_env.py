@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from dpdjax.crlb import error_bound
-from dpdjax.env import EnvConfig, EnvParams, LocationEnv, agent_features, known_scenario
+from dpdjax.env import EnvConfig, EnvParams, LocationEnv, action_displacements, agent_features, known_scenario
 from dpdjax.estimator import dpd_statistic, noise_estimate
 from dpdjax.physics import World, sample_statistic, synthesize
 
@@ -178,3 +178,47 @@ def test_no_preset_observes_the_truth(preset):
     for x, y in zip(a[:3], b[:3]):
         assert np.all(np.isfinite(np.asarray(x)))
         np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
+
+
+def test_disc_moves_project_stop_or_block_a_move_into_the_forbidden_disc():
+    """Known answers on the default map (emitter at the origin, forbidden radius r): from a
+    station on the disc's edge, a push towards the emitter at 45 degrees to the radius slides
+    it along the edge under "project" and leaves it in place under "stop" and "block"; an
+    approach from outside stops where its path meets the edge under "stop", stays under
+    "block"; a move that ends outside the disc is the same in every mode."""
+    world = World.default()
+    r = float(world.forbidden_radius)
+    moves = {m: LocationEnv(EnvConfig(disc_moves=m)) for m in ("project", "stop", "block")}
+    env = moves["project"]
+    disp = np.asarray(action_displacements(env.config), np.float64)
+    # the move actions by (unit direction rounded to 3 decimals, length in m)
+    idx = {tuple(float(x) for x in np.round(d / np.linalg.norm(d), 3)) + (round(float(np.linalg.norm(d))),): i
+           for i, d in enumerate(disp) if np.linalg.norm(d) > 0}
+    west_300 = idx[(-1.0, 0.0, 300)]
+    south_west_100 = idx[(-0.707, -0.707, 100)]
+    north_100 = idx[(0.0, 1.0, 100)]
+    edge = jnp.array([[r * (1 + 1e-6), 0.0]])
+    far = jnp.array([[r + 200.0, 0.0]])  # 200 m outside the edge, approaching along the radius
+    out = {m: np.asarray(e.move(edge, jnp.array([south_west_100]), world)) for m, e in moves.items()}
+    slid = out["project"][0]
+    np.testing.assert_allclose(np.linalg.norm(slid), r, rtol=1e-5)  # on the edge ...
+    assert slid[1] < -60.0  # ... moved along it by the move's tangential part (70.7 m)
+    np.testing.assert_allclose(out["stop"], edge, atol=1e-2)
+    np.testing.assert_allclose(out["block"], edge, atol=1e-6)
+    approach = {m: np.asarray(e.move(far, jnp.array([west_300]), world)) for m, e in moves.items()}
+    np.testing.assert_allclose(approach["stop"], [[r, 0.0]], atol=1e-2)  # stops on the edge, on its line
+    np.testing.assert_allclose(approach["project"], [[r, 0.0]], atol=1e-2)  # radial: the same point
+    np.testing.assert_allclose(approach["block"], far, atol=1e-6)
+    # an oblique approach: "stop" ends on the edge on the move's own line, "project" does not
+    start = jnp.array([[r + 50.0, 400.0]])
+    sw = {m: np.asarray(e.move(start, jnp.array([idx[(-0.707, -0.707, 300)]]), world))[0] for m, e in moves.items()}
+    np.testing.assert_allclose(np.linalg.norm(sw["stop"]), r, rtol=1e-5)
+    d = sw["stop"] - np.asarray(start[0])
+    assert abs(d[0] - d[1]) < 1e-2 and 0 < -d[0] < 300 / np.sqrt(2)  # along (-1, -1), shortened
+    assert np.linalg.norm(sw["project"] - sw["stop"]) > 1.0
+    # a move that ends outside the disc is the same in every mode
+    ok = {m: np.asarray(e.move(edge, jnp.array([north_100]), world)) for m, e in moves.items()}
+    for m in ("stop", "block"):
+        np.testing.assert_allclose(ok[m], ok["project"], atol=1e-6)
+    with pytest.raises(ValueError, match="^disc_moves"):
+        EnvConfig(disc_moves="slide")
