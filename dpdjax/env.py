@@ -479,7 +479,8 @@ class LocationEnv:
 
     def move(self, stations: Array, actions: Array, world: World) -> Array:
         """Apply discrete move actions [L] int to stations [L, 2]; end positions made feasible
-        (``disc_moves``: a move into a forbidden disc projected onto its edge, or refused)."""
+        (``disc_moves``: a move into a forbidden disc projected onto its edge, stopped where
+        its path meets the edge, or refused)."""
         step = self._moves[actions].astype(stations.dtype)
         target = stations + step
         if self.config.disc_moves == "block":

@@ -30,10 +30,10 @@ import optax
 from flax import struct
 from jax.sharding import Mesh
 
+from dpdjax import privileged
 from dpdjax.agents.losses import counterfactual_advantage, lambda_returns, policy_loss, td_loss
 from dpdjax.agents.messaging import gaussian_kl, message_size, sample_message
 from dpdjax.agents.mixer import vdn_mix
-from dpdjax import privileged
 from dpdjax.agents.networks import AgentNetworks, make_networks
 from dpdjax.config import HParams, TrainConfig
 from dpdjax.env import EnvParams, LocationEnv, Observation
