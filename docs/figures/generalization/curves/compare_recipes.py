@@ -1,0 +1,76 @@
+"""Compare generalist recipes on the 256 held-out maps from committed curve outputs.
+
+Each recipe is a list of curve JSONs (one per seed; ``generalist_curves`` outputs, or the
+session-23 screen JSONs of ``screen/``); its per-seed figure is the deployed policy's (the
+parameters' moving average) mean ratio to the oracle after the last update. Seeds are the
+unit: mean ± s.e. over seeds and Welch's test against ``general_fast``. Secondary: the
+seeds' mean ratio per map, paired by map against sense and search and against
+``general_fast``'s seeds' mean per map.
+
+Usage (from the repository root):
+    PYTHONPATH=. python docs/figures/generalization/curves/compare_recipes.py > docs/figures/generalization/curves/compare_recipes.md
+"""
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from experiments import stats
+
+HERE = Path(__file__).parent
+
+
+def final_ratios(path: Path) -> np.ndarray:
+    """The deployed policy's per-map ratios after the last update of one seed's curve."""
+    d = json.loads(path.read_text())
+    if "curves" in d:  # generalist_curves output, one seed
+        (curve,) = d["curves"]
+        return np.asarray(curve["points"][-1]["average"]["ratios"], np.float64)
+    return np.asarray(d["points"][-1]["avg_ratios"], np.float64)  # the session-23 screen
+
+
+def search_ratios() -> np.ndarray:
+    d = json.loads((HERE / "general_fast_s2" / "generalist_curves_general_fast.json").read_text())
+    return np.asarray(d["search_ratios"], np.float64)
+
+
+RECIPES = {
+    "general_fast (1,200 updates)": [HERE / "screen" / "general_fast_s0.json", HERE / "screen" / "general_fast_s1.json",
+                                     HERE / "general_fast_s2" / "generalist_curves_general_fast.json"],
+    "general_final (terminal bonus, 1,200 updates)": [
+        HERE / f"general_final_s{s}" / "generalist_curves_general_final.json" for s in (0, 1, 2)],
+    "general_long (2,400 updates)": [HERE / "general_fast_2400_s0" / "generalist_curves_general_fast.json",
+                                     HERE / "general_long_s1" / "generalist_curves_general_long.json",
+                                     HERE / "general_long_s2" / "generalist_curves_general_long.json"],
+}
+
+
+def main() -> None:
+    ss = search_ratios()
+    rows, per_map = {}, {}
+    for name, paths in RECIPES.items():
+        paths = [p for p in paths if p.exists()]
+        r = np.stack([final_ratios(p) for p in paths])  # [seeds, maps]
+        rows[name] = r.mean(1)
+        per_map[name] = r.mean(0)
+    ref = "general_fast (1,200 updates)"
+    print("| recipe | seeds | ratio per seed | mean ± s.e. (seeds) | minus general_fast, Welch (seeds) | "
+          "seeds' mean per map: median, 90th pct | minus sense and search, paired by map | "
+          "minus general_fast, paired by map |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    for name, r in rows.items():
+        w = stats.welch(r, rows[ref])
+        p_ss = stats.paired(per_map[name], ss)
+        p_ref = stats.paired(per_map[name], per_map[ref])
+        welch = "" if name == ref or w["p"] is None else f"{w['difference']:+.3f} ± {w['standard_error']:.3f} (p = {w['p']:.2g})"
+        paired_ref = "" if name == ref else f"{p_ref['difference']:+.3f} ± {p_ref['standard_error']:.3f} (p = {p_ref['p']:.2g})"
+        print(f"| {name} | {r.size} | {', '.join(f'{x:.3f}' for x in r)} | {r.mean():.3f} ± {stats.standard_error(r):.3f} | "
+              f"{welch} | {np.median(per_map[name]):.3f}, {np.percentile(per_map[name], 90):.3f} | "
+              f"{p_ss['difference']:+.3f} ± {p_ss['standard_error']:.3f} (p = {p_ss['p']:.2g}) | {paired_ref} |")
+    print(f"\nsense and search on the same maps: {ss.mean():.3f}; 256 maps; the paired-by-map columns ignore "
+          "the spread between seeds (secondary).")
+
+
+if __name__ == "__main__":
+    main()
