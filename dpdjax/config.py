@@ -309,7 +309,8 @@ PRESETS["general_fast"] = Preset(
     dataclasses.replace(_PAPER_HPARAMS, lr=3e-3),
     description="general with paper_fast's learner, 1,200 updates and the parameters' average as the policy")
 # The same, trained twice as long: general_fast's curves were still falling at update 1,200
-# (seed 0: 1.163 there, 1.129 at 1,800), and 2,400 updates fit the 30-minute budget alone.
+# (seed 0: 1.163 there, 1.129 at 1,800); 2,400 updates should take ~22 minutes alone (663 s
+# measured for 1,200), inside the 30-minute budget (not yet timed alone).
 PRESETS["general_long"] = Preset(
     "general_long", dataclasses.replace(PRESETS["general_fast"].config, n_updates=2400),
     PRESETS["general_fast"].hparams, description="general_fast trained for 2,400 updates")
