@@ -322,6 +322,13 @@ PRESETS["general_long"] = Preset(
 PRESETS["general_final"] = Preset(
     "general_final", dataclasses.replace(PRESETS["general_fast"].config, shaping="terminal_bonus"),
     PRESETS["general_fast"].hparams, description="general_fast trained on the final bound's bonus (terminal_bonus)")
+# Both: general_long's 2,400 updates on general_final's final-bound bonus. Three seeds each
+# ended at 1.128 +- 0.004 (general_long) and 1.144 +- 0.006 (general_final) against
+# general_fast's 1.163 +- 0.007 on the 256 held-out maps (docs/figures/generalization/curves).
+PRESETS["general_long_final"] = Preset(
+    "general_long_final", dataclasses.replace(PRESETS["general_long"].config, shaping="terminal_bonus"),
+    PRESETS["general_fast"].hparams,
+    description="general_fast trained for 2,400 updates on the final bound's bonus (terminal_bonus)")
 # The same learner with a critic that reads the truth while training (an asymmetric
 # actor-critic, dpdjax.privileged): the policy still sees the observations alone.
 PRESETS["general_truth"] = Preset(

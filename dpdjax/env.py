@@ -607,7 +607,12 @@ class LocationEnv:
         ``previous`` (None at reset) updated with this interception's stations; else None."""
         if not self.config.measured_rise:
             return None
-        level = jnp.max(_corrected_snr(self._features(u, known, t, world), known, estimate))
+        return self._clear_level(self._features(u, known, t, world), known, estimate, previous)
+
+    @staticmethod
+    def _clear_level(feats: Array, known: Scenario, estimate: Array, previous: Array | None) -> Array:
+        """:meth:`clear_level` from this interception's features ``feats`` [L, F]."""
+        level = jnp.max(_corrected_snr(feats, known, estimate))
         return level if previous is None else jnp.maximum(previous, level)
 
     def snr_memory(self, u: Array, known: Scenario, t: Array, world: World,
@@ -617,7 +622,12 @@ class LocationEnv:
         else (None, None)."""
         if not self.config.snr_memory:
             return None, None
-        snr_db = self._features(u, known, t, world)[:, 3] * 20.0
+        return self._snr_memory(self._features(u, known, t, world), known, previous)
+
+    @staticmethod
+    def _snr_memory(feats: Array, known: Scenario, previous: Tuple[Array, Array] | None) -> Tuple[Array, Array]:
+        """:meth:`snr_memory` from this interception's features ``feats`` [L, F]."""
+        snr_db = feats[:, 3] * 20.0
         if previous is None:
             return snr_db, known.stations
         best, spot = previous
@@ -630,16 +640,23 @@ class LocationEnv:
         estimate; ``clear_level``: the previous :meth:`clear_level` (``measured_rise``; None at
         reset); ``memory``: the previous :meth:`snr_memory` (``snr_memory``; None at reset)."""
         feats = self._features(u, known, t, world)
+        level = self._clear_level(feats, known, estimate, clear_level) if self.config.measured_rise else None
+        memory = self._snr_memory(feats, known, memory) if self.config.snr_memory else None
+        return self._observation(feats, known, estimate, world, level, memory)
+
+    def _observation(self, feats: Array, known: Scenario, estimate: Array, world: World,
+                     level: Array | None, memory: Tuple[Array, Array] | None) -> Observation:
+        """:meth:`observe` from this interception's features ``feats`` [L, F] and the memories
+        already updated with it (``level``: the clear level; ``memory``: best SNR and spot)."""
         extra = []
         if self.config.share_estimate:
             rel = (estimate[None] - known.stations[:, None]).reshape(known.stations.shape[0], -1) if self._multi \
                 else estimate - known.stations
             extra.append(rel / world.half_extent)
         if self.config.measured_rise:
-            level = self.clear_level(u, known, t, estimate, world, clear_level)
             extra.append(((level - _corrected_snr(feats, known, estimate)) / 20.0)[:, None])
         if self.config.snr_memory:
-            best, spot = self.snr_memory(u, known, t, world, memory)
+            best, spot = memory
             h, snr_db = world.half_extent, feats[:, 3] * 20.0
             g = jnp.argmax(best)
             extra += [(spot - known.stations) / h, ((best - snr_db) / 20.0)[:, None],
@@ -658,11 +675,12 @@ class LocationEnv:
         u, known = self.sense(k_sense, world, truth)
         estimate = self.locate(u, known, world)
         t = jnp.zeros((), jnp.int32)
-        best_snr, best_spot = self.snr_memory(u, known, t, world)
+        feats = self._features(u, known, t, world)
+        best_snr, best_spot = self._snr_memory(feats, known, None) if self.config.snr_memory else (None, None)
+        level = self._clear_level(feats, known, estimate, None) if self.config.measured_rise else None
         state = EnvState(stations=stations, estimate=estimate, t=t, bound=self.true_bound(world, stations, truth),
-                         clear_level=self.clear_level(u, known, t, estimate, world), best_snr=best_snr,
-                         best_spot=best_spot)
-        obs = self.observe(u, known, t, estimate, world)
+                         clear_level=level, best_snr=best_snr, best_spot=best_spot)
+        obs = self._observation(feats, known, estimate, world, level, (best_snr, best_spot))
         if self.config.rule_action:
             memory, obs, proposal = self.guide(init_search(self.config.n_stations), obs, world)
             state = state.replace(rule=memory, rule_actions=proposal)
@@ -681,11 +699,12 @@ class LocationEnv:
         emitter_bounds = error_bounds_multi(truth) if self._multi else None  # [H] m, computed once
         bound = self.true_bound(world, stations, truth) if emitter_bounds is None else self.combine(emitter_bounds)
         previous = None if state.best_snr is None else (state.best_snr, state.best_spot)
-        best_snr, best_spot = self.snr_memory(u, known, t, world, previous)
+        feats = self._features(u, known, t, world)
+        best_snr, best_spot = self._snr_memory(feats, known, previous) if self.config.snr_memory else (None, None)
+        level = self._clear_level(feats, known, estimate, state.clear_level) if self.config.measured_rise else None
         new_state = EnvState(stations=stations, estimate=estimate, t=t, bound=bound,
-                             clear_level=self.clear_level(u, known, t, estimate, world, state.clear_level),
-                             best_snr=best_snr, best_spot=best_spot)
-        obs = self.observe(u, known, t, estimate, world, state.clear_level, previous)
+                             clear_level=level, best_snr=best_snr, best_spot=best_spot)
+        obs = self._observation(feats, known, estimate, world, level, (best_snr, best_spot))
         if self.config.rule_action:
             memory, obs, proposal = self.guide(state.rule, obs, world)
             new_state = new_state.replace(rule=memory, rule_actions=proposal)

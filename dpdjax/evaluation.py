@@ -83,7 +83,8 @@ def _evaluate(config: TrainConfig, mesh: Mesh | None, params, env_params, key):
     parts = make_components(config, mesh)
     env_params = eval_env_params(config) if env_params is None else env_params
     key = jax.random.PRNGKey(config.eval_seed) if key is None else key
-    run = lambda mode: rollout(parts, params, key, n_envs=config.eval_episodes, mode=mode, env_params=env_params)
+    run = lambda mode: rollout(parts, params, key, n_envs=config.eval_episodes, mode=mode, env_params=env_params,
+                               store_truth=False)
     both = jax.lax.map(run, jnp.array([GREEDY, RANDOM]))
     return jax.tree.map(lambda x: x[0], both), jax.tree.map(lambda x: x[1], both)
 

@@ -274,8 +274,12 @@ SAMPLE, GREEDY, RANDOM = 0, 1, 2  # rollout modes
 
 
 def rollout(parts: Components, params, key: Array, *, n_envs: int, mode=SAMPLE,
-            env_params: EnvParams | None = None) -> Trajectory:
+            env_params: EnvParams | None = None, store_truth: bool = True) -> Trajectory:
     """Run ``n_envs`` fresh episodes of ``t_max`` steps.
+
+    ``store_truth`` (static): with ``critic_truth``, store the critic's truth features in
+    ``Trajectory.truth`` (the learner needs them; an evaluation, which runs no critic, passes
+    False and its ``truth`` is None).
 
     mode (may be traced): SAMPLE (training: stochastic actions and messages), GREEDY
     (evaluation: argmax actions, message = its mean) or RANDOM (uniform random actions: the
@@ -305,7 +309,8 @@ def rollout(parts: Components, params, key: Array, *, n_envs: int, mode=SAMPLE,
                                                               env_params)
         step = Trajectory(obs=obs, first=first, eps=eps, actions=actions, log_probs=log_probs, rewards=reward,
                           dones=done, bounds=info["bound"], prev_bounds=state.bound, in_low_snr=info["in_low_snr"],
-                          stations=state2.stations, truth=episode_truth(parts, state, env_params))
+                          stations=state2.stations,
+                          truth=episode_truth(parts, state, env_params) if store_truth else None)
         return (carry, obs2, state2, jnp.zeros_like(first)), step
 
     init = (init_carry(cfg, n_envs), obs, state, jnp.ones((n_envs,), bool))

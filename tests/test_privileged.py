@@ -59,6 +59,11 @@ def test_only_the_critic_reads_the_truth():
     for a, b in ((logits, logits2), (enc, enc2), (msg, msg2)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert float(jnp.max(jnp.abs(q - q2))) > 1e-4
+    # without storing them (evaluations: no critic runs) the same episode, truth None
+    bare = jax.jit(lambda k: rollout(parts, params, k, n_envs=4, store_truth=False))(jax.random.PRNGKey(1))
+    assert bare.truth is None
+    np.testing.assert_array_equal(np.asarray(bare.actions), np.asarray(traj.actions))
+    np.testing.assert_array_equal(np.asarray(bare.bounds), np.asarray(traj.bounds))
 
 
 def traj_worlds(parts, key, n):
