@@ -43,7 +43,11 @@ RECIPES = {
     "general_long (2,400 updates)": [HERE / "general_fast_2400_s0" / "generalist_curves_general_fast.json",
                                      HERE / "general_long_s1" / "generalist_curves_general_long.json",
                                      HERE / "general_long_s2" / "generalist_curves_general_long.json"],
+    "general_long_final (2,400 updates, terminal bonus)": [
+        HERE / f"general_long_final_s{s}" / "generalist_curves_general_long_final.json" for s in (0, 1, 2)],
 }
+# Pairs of recipes compared by Welch's test over seeds below the table (the later recipe minus the earlier).
+PAIRS = [("general_long (2,400 updates)", "general_long_final (2,400 updates, terminal bonus)")]
 
 
 def main() -> None:
@@ -51,6 +55,8 @@ def main() -> None:
     rows, per_map = {}, {}
     for name, paths in RECIPES.items():
         paths = [p for p in paths if p.exists()]
+        if not paths:
+            continue
         r = np.stack([final_ratios(p) for p in paths])  # [seeds, maps]
         rows[name] = r.mean(1)
         per_map[name] = r.mean(0)
@@ -70,6 +76,13 @@ def main() -> None:
               f"{p_ss['difference']:+.3f} ± {p_ss['standard_error']:.3f} (p = {p_ss['p']:.2g}) | {paired_ref} |")
     print(f"\nsense and search on the same maps: {ss.mean():.3f}; 256 maps; the paired-by-map columns ignore "
           "the spread between seeds (secondary).")
+    for a, b in PAIRS:
+        if a in rows and b in rows:
+            w = stats.welch(rows[b], rows[a])
+            p = stats.paired(per_map[b], per_map[a])
+            print(f"\n{b} minus {a}: {w['difference']:+.3f} ± {w['standard_error']:.3f}, Welch p = {w['p']:.2g} "
+                  f"({rows[b].size} + {rows[a].size} seeds); paired by map {p['difference']:+.3f} ± "
+                  f"{p['standard_error']:.3f} (p = {p['p']:.2g}, secondary)")
 
 
 if __name__ == "__main__":
