@@ -25,7 +25,9 @@ sense and search, paired by map.
 ``--naive`` trains the naive agents (no message, as ``python -m dpdjax.train --no-comm``).
 ``--merge JSON ...`` trains nothing: it combines the seeds of earlier outputs of the same
 training preset and variant (e.g. one process per seed) into one table. Writes
-DIR/generalist_curves_<training>[_naive].{json,md,png}.
+DIR/generalist_curves_<training>[_naive].{json,md,png} and, per trained seed, the deployed
+policy's parameters after the last update, DIR/generalist_curves_<training>[_naive]_s<seed>.msgpack
+(:func:`load_policy` reads them back, to score the same policy on other maps).
 """
 
 from __future__ import annotations
@@ -34,12 +36,14 @@ import dataclasses
 import json
 import math
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
+from flax import serialization
 
 from dpdjax.cliutil import ranged, run_command
-from dpdjax.config import PRESETS, config_to_dict, hparams_to_dict
+from dpdjax.config import PRESETS, TrainConfig, config_from_dict, config_to_dict, hparams_to_dict
 from dpdjax.env import EnvParams
 from dpdjax.errors import UsageError
 from dpdjax.evaluation import evaluate, heldout_worlds, run_sense_and_search
@@ -77,9 +81,10 @@ def score(config, params, maps, key, oracle, search_ratio, emitters) -> dict:
 
 
 def curve(name: str, seed: int, n_maps: int, every: int, maps, key, oracle, search_ratio, emitters,
-          updates: int | None = None, naive: bool = False) -> dict:
+          updates: int | None = None, naive: bool = False, save: Path | None = None) -> dict:
     """Train preset ``name`` (``updates`` of them: default the preset's; ``naive``: without
-    messages) from ``seed``, scoring the policy every ``every`` updates."""
+    messages) from ``seed``, scoring the policy every ``every`` updates; ``save``: write the
+    deployed policy's parameters after the last update there (msgpack)."""
     preset = PRESETS[name]
     config = dataclasses.replace(preset.config, eval_episodes=n_maps, comm=preset.config.comm and not naive,
                                  n_updates=preset.config.n_updates if updates is None else updates)
@@ -107,7 +112,25 @@ def curve(name: str, seed: int, n_maps: int, every: int, maps, key, oracle, sear
               f"± {deployed['ratio_se']:.3f}, minus sense and search "
               f"{deployed['minus_search_paired']['difference']:+.3f}", flush=True)
         points.append(point)
+    if save is not None:
+        deployed = runner.params if runner.average is None else runner.average
+        save.write_bytes(serialization.msgpack_serialize(jax.device_get(deployed)))
     return dict(seed=seed, points=points, train_wall_s=train_s)
+
+
+def load_policy(json_path: Path, seed: int) -> tuple[TrainConfig, dict]:
+    """The deployed policy of ``seed`` written beside an output ``json_path`` of this
+    experiment: (its training config, with ``eval_episodes`` the experiment's map count and
+    the variant's ``comm``, ready for :func:`dpdjax.evaluation.evaluate`; its parameters)."""
+    json_path = Path(json_path)
+    r = json.loads(json_path.read_text())
+    path = json_path.with_name(f"{json_path.stem}_s{seed}.msgpack")
+    if r.get("experiment") != NAME or not path.exists():
+        raise UsageError(f"{json_path}: no {NAME} policy of seed {seed} beside it ({path.name})")
+    config = config_from_dict(r["training_config"])
+    config = dataclasses.replace(config, eval_episodes=r["n_maps"], comm=config.comm and not r["naive"],
+                                 n_updates=config.n_updates if r["updates"] is None else r["updates"])
+    return config, serialization.msgpack_restore(path.read_bytes())
 
 
 def merged(paths, training: str, oracle: np.ndarray, naive: bool) -> list:
@@ -196,11 +219,12 @@ def main(argv=None) -> dict:
         shared, gap = geometry(np.asarray(stations), emitters)
         reference[label] = dict(in_low_snr=float(np.asarray(low).mean()), clumped_fraction=float(shared.mean()),
                                 bearing_gap_deg=float(gap.mean()))
+    name = f"{NAME}_{args.training}" + ("_naive" if args.naive else "")
     if args.merge:
         curves = merged(args.merge, args.training, oracle, args.naive)
     else:
         curves = [curve(args.training, s, preset.n_static, args.every, maps, key, oracle, search_ratio, emitters,
-                        args.updates, args.naive) for s in setup.seeds]
+                        args.updates, args.naive, save=out / f"{name}_s{s}.msgpack") for s in setup.seeds]
     finals = [c["points"][-1].get("average", c["points"][-1]["params"]) for c in curves]
     per_map = np.mean([f["ratios"] for f in finals], axis=0)
     summary = dict(n_seeds=len(curves), average=training.param_average > 0,
@@ -215,7 +239,6 @@ def main(argv=None) -> dict:
                   training_hparams=hparams_to_dict(PRESETS[args.training].hparams),
                   every=args.every, updates=args.updates, n_maps=preset.n_static, oracle_bound_m=oracle.tolist(),
                   search_ratios=search_ratio.tolist(), reference_geometry=reference, curves=curves, summary=summary)
-    name = f"{NAME}_{args.training}" + ("_naive" if args.naive else "")
     plot(out / f"{name}.png", result)
     result["wall_s"] = time.perf_counter() - t0
     return cli.write_results(out, name, result, table(result), result["wall_s"])

@@ -95,6 +95,19 @@ def test_generalist_curves_score_the_policy_as_it_trains(tmp_path, cache, capsys
     assert all(120.0 - 1e-6 <= v["bearing_gap_deg"] <= 360.0 for v in r["reference_geometry"].values())
     assert (tmp_path / "generalist_curves_general_quick.png").stat().st_size > 10_000
     assert "minus sense and search" in (tmp_path / "generalist_curves_general_quick.md").read_text()
+    # the deployed policy is kept: scored again on the same maps it gives the same final ratio
+    import jax
+    from dpdjax.env import EnvParams
+    from dpdjax.errors import UsageError
+    from dpdjax.evaluation import evaluate, heldout_worlds
+    config, params = gc.load_policy(tmp_path / "generalist_curves_general_quick.json", 0)
+    q = g.GENERALIZATION_PRESETS["quick"]
+    greedy, _ = evaluate(config, params, EnvParams(world=heldout_worlds(n, **q.train.map_kwargs)),
+                         jax.random.PRNGKey(q.train.eval_seed))
+    np.testing.assert_allclose((np.asarray(greedy.bounds[-1], np.float64) / oracle).mean(), last["ratio_mean"],
+                               rtol=1e-6)
+    with pytest.raises(UsageError, match="seed 1"):
+        gc.load_policy(tmp_path / "generalist_curves_general_quick.json", 1)
     # --merge: the same curves from the written file, nothing trained
     m = gc.main(["--preset", "quick", "--training", "general_quick", "--out", str(tmp_path / "m"), "--cache", str(cache),
                  "--merge", str(tmp_path / "generalist_curves_general_quick.json")])

@@ -76,6 +76,7 @@ def main() -> None:
               f"{p_ss['difference']:+.3f} ± {p_ss['standard_error']:.3f} (p = {p_ss['p']:.2g}) | {paired_ref} |")
     print(f"\nsense and search on the same maps: {ss.mean():.3f}; 256 maps; the paired-by-map columns ignore "
           "the spread between seeds (secondary).")
+    against_table(per_map)
     for a, b in PAIRS:
         if a in rows and b in rows:
             w = stats.welch(rows[b], rows[a])
@@ -83,6 +84,28 @@ def main() -> None:
             print(f"\n{b} minus {a}: {w['difference']:+.3f} ± {w['standard_error']:.3f}, Welch p = {w['p']:.2g} "
                   f"({rows[b].size} + {rows[a].size} seeds); paired by map {p['difference']:+.3f} ± "
                   f"{p['standard_error']:.3f} (p = {p['p']:.2g}, secondary)")
+
+
+def against_table(per_map: dict) -> None:
+    """The best recipe's seeds' mean ratio per map minus every method of the committed
+    generalization table (docs/figures/generalization/generalization.json), paired by map; the
+    table's oracle must be the curves' (the same maps)."""
+    table = json.loads((HERE.parent / "generalization.json").read_text())
+    curve = json.loads((HERE / "general_fast_s2" / "generalist_curves_general_fast.json").read_text())
+    if not np.allclose(table["oracle_bound_m"], curve["oracle_bound_m"], rtol=1e-4):
+        raise SystemExit("the committed table was scored on other maps or another oracle")
+    name = min(per_map, key=lambda n: per_map[n].mean())
+    print(f"\n{name}, the seeds' mean ratio per map ({per_map[name].mean():.3f}), minus each method of "
+          "generalization.json, paired by map (256 maps):\n")
+    print("| method | its ratio | difference ± s.e. (p) | below by > 2 s.e. |")
+    print("| --- | --- | --- | --- |")
+    for method, m in table["methods"].items():
+        if method.startswith("gradient (true world"):
+            continue
+        q = stats.paired(per_map[name], np.asarray(m["ratios"], np.float64))
+        below = q["difference"] + 2 * q["standard_error"] < 0
+        print(f"| {method} | {m['ratio_mean']:.3f} | {q['difference']:+.3f} ± {q['standard_error']:.3f} "
+              f"(p = {q['p']:.2g}) | {'yes' if below else 'no'} |")
 
 
 if __name__ == "__main__":
