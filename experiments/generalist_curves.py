@@ -3,10 +3,12 @@ the per-map oracle moves over training, against sense and search on the same map
 
     python -m experiments.generalist_curves --training general_fast --out DIR [--seeds 0 1]
         [--every 100] [--updates N] [--naive] [--preset {quick,paper}] [--cache CACHE] [--merge JSON ...]
+        [--maps-seed K]
 
 Maps and methods are those of :mod:`experiments.generalization` (paper: its 256 held-out maps,
 key chain 777, the fixed evaluation starts and noise; the oracle by the same suite and budget,
-cached in CACHE; sense and search from the same starts). Each seed trains ``--training`` (a
+cached in CACHE; sense and search from the same starts); ``--maps-seed K`` draws them from
+another key chain, fold_in(PRNGKey(K), i), to score the same trainings on fresh maps. Each seed trains ``--training`` (a
 :data:`dpdjax.config.PRESETS` name on random maps with the experiment's station count) from
 ``PRNGKey(seed)`` as ``python -m dpdjax.train`` does (the same initialisation, key chain and
 updates, in compiled chunks of gcd(``--every``, 10) updates instead of ``chunk_updates``).
@@ -46,7 +48,7 @@ from dpdjax.cliutil import ranged, run_command
 from dpdjax.config import PRESETS, TrainConfig, config_from_dict, config_to_dict, hparams_to_dict
 from dpdjax.env import EnvParams
 from dpdjax.errors import UsageError
-from dpdjax.evaluation import evaluate, heldout_worlds, run_sense_and_search
+from dpdjax.evaluation import HELDOUT_MAP_SEED, evaluate, heldout_worlds, run_sense_and_search
 from dpdjax.plotting import new_figure
 from dpdjax.train import init_runner, make_chunk, make_components
 from experiments import cli, stats
@@ -66,6 +68,9 @@ def _extra(p):
                    help="no training: merge the curves of earlier outputs (one training preset, the same maps)")
     p.add_argument("--updates", type=ranged(int, 1, None), default=None,
                    help="train this many updates instead of the preset's (>= 1; a schedule over n_updates follows it)")
+    p.add_argument("--maps-seed", type=ranged(int, 0, None), default=HELDOUT_MAP_SEED,
+                   help=f"key chain of the held-out maps (default {HELDOUT_MAP_SEED}, the experiment's; another "
+                        "chain scores the same trainings on fresh maps)")
 
 
 def score(config, params, maps, key, oracle, search_ratio, emitters) -> dict:
@@ -207,9 +212,9 @@ def main(argv=None) -> dict:
     check_same_maps(preset, args.training)
     training = PRESETS[args.training].config
     t0 = time.perf_counter()
-    maps = heldout_worlds(preset.n_static, **preset.train.map_kwargs)
+    maps = heldout_worlds(preset.n_static, **preset.train.map_kwargs, seed=args.maps_seed)
     key = jax.random.PRNGKey(preset.train.eval_seed)
-    best = suite_cached(preset, maps, setup.cache)[ORACLE]
+    best = suite_cached(preset, maps, setup.cache, args.maps_seed)[ORACLE]
     oracle = best.bound_true.astype(np.float64)
     ss = run_sense_and_search(preset.train, maps, key, fast_compile=preset.fast_compile)
     search_ratio = np.asarray(ss.bounds[-1], np.float64) / oracle
@@ -234,6 +239,7 @@ def main(argv=None) -> dict:
                    search_ratio_mean=float(search_ratio.mean()),
                    minus_search_paired=stats.paired(per_map, search_ratio))
     result = dict(cli.meta(preset, experiment=NAME, seeds_used=[c["seed"] for c in curves]), training=args.training,
+                  heldout_map_seed=args.maps_seed,
                   naive=args.naive,
                   training_config=config_to_dict(training),
                   training_hparams=hparams_to_dict(PRESETS[args.training].hparams),

@@ -59,7 +59,7 @@ from dpdjax.baselines.suite import SuiteBudget, SuiteResult
 from dpdjax.cliutil import run_command
 from dpdjax.config import PRESETS, config_to_dict
 from dpdjax.errors import UsageError
-from dpdjax.evaluation import CLUMP_M, ORACLE, clumped, heldout_worlds, largest_bearing_gap, run_sense_and_search
+from dpdjax.evaluation import CLUMP_M, HELDOUT_MAP_SEED, ORACLE, clumped, heldout_worlds, largest_bearing_gap, run_sense_and_search
 from dpdjax.plotting import new_figure, plot_map
 from experiments import cli, stats
 from experiments.presets import ExperimentPreset
@@ -104,12 +104,16 @@ def with_training(preset: ExperimentPreset, training: str | None) -> ExperimentP
         raise UsageError(f"--training: {e}") from None
 
 
-def suite_cached(preset: ExperimentPreset, maps, cache: Path) -> Dict[str, SuiteResult]:
+def suite_cached(preset: ExperimentPreset, maps, cache: Path, maps_seed: int = HELDOUT_MAP_SEED
+                 ) -> Dict[str, SuiteResult]:
     """:func:`run_suite` of the model-based methods on ``maps``, cached in CACHE/suite-<digest>.npz
-    (the digest of the map distribution, count, station count and budget)."""
+    (the digest of the map distribution, count, station count, budget and, where it is not the
+    default held-out chain, the maps' key chain ``maps_seed``)."""
     train = preset.train
     key = dict(maps=train.map_kwargs, n=preset.n_static, L=train.env.n_stations, budget=dataclasses.asdict(preset.static),
                methods=MODEL_METHODS, fast=preset.fast_compile)
+    if maps_seed != HELDOUT_MAP_SEED:  # the default chain keeps the digest it always had
+        key["maps_seed"] = maps_seed
     return cached_suite(cache, key, maps, train.env.n_stations, preset.static, MODEL_METHODS,
                         fast_compile=preset.fast_compile)
 

@@ -155,6 +155,7 @@ SCRIPT_FLAGS = [
     ("experiments.ablation", "--seeds", "-2", []),
     ("experiments.generalist_curves", "--every", "0", ["--preset", "quick", "--training", "general_quick"]),
     ("experiments.generalist_curves", "--updates", "0", ["--preset", "quick", "--training", "general_quick"]),
+    ("experiments.generalist_curves", "--maps-seed", "-1", ["--preset", "quick", "--training", "general_quick"]),
     ("benchmarks.breakdown", "--n-envs", "0", []),
     ("benchmarks.breakdown", "--repeats", "-1", []),
     ("benchmarks.env_throughput", "--n-envs", "0", []),

@@ -108,6 +108,15 @@ def test_generalist_curves_score_the_policy_as_it_trains(tmp_path, cache, capsys
                                rtol=1e-6)
     with pytest.raises(UsageError, match="seed 1"):
         gc.load_policy(tmp_path / "generalist_curves_general_quick.json", 1)
+    # another key chain: the same training scored on other maps, another oracle; not mergeable
+    f = gc.main(["--preset", "quick", "--training", "general_quick", "--seeds", "0", "--every", "5",
+                 "--maps-seed", "4321", "--out", str(tmp_path / "f"), "--cache", str(cache)])
+    assert f["heldout_map_seed"] == 4321 and r["heldout_map_seed"] == 777
+    assert not np.allclose(f["oracle_bound_m"], oracle)
+    assert f["curves"][0]["points"][-1]["train_final_bound_m"] == c["points"][-1]["train_final_bound_m"]
+    with pytest.raises(UsageError, match="other maps"):
+        gc.main(["--preset", "quick", "--training", "general_quick", "--out", str(tmp_path / "fm"), "--cache", str(cache),
+                 "--merge", str(tmp_path / "generalist_curves_general_quick.json"), "--maps-seed", "4321"])
     # --merge: the same curves from the written file, nothing trained
     m = gc.main(["--preset", "quick", "--training", "general_quick", "--out", str(tmp_path / "m"), "--cache", str(cache),
                  "--merge", str(tmp_path / "generalist_curves_general_quick.json")])
