@@ -77,6 +77,7 @@ def main() -> None:
     print(f"\nsense and search on the same maps: {ss.mean():.3f}; 256 maps; the paired-by-map columns ignore "
           "the spread between seeds (secondary).")
     against_table(per_map)
+    fresh_maps()
     for a, b in PAIRS:
         if a in rows and b in rows:
             w = stats.welch(rows[b], rows[a])
@@ -106,6 +107,42 @@ def against_table(per_map: dict) -> None:
         below = q["difference"] + 2 * q["standard_error"] < 0
         print(f"| {method} | {m['ratio_mean']:.3f} | {q['difference']:+.3f} ± {q['standard_error']:.3f} "
               f"(p = {q['p']:.2g}) | {'yes' if below else 'no'} |")
+
+
+FRESH = {  # recipe -> (curve JSON on the held-out chain 777, the same training scored on chain 9001), per seed
+    "general_long_final": [(HERE / f"general_long_final_s{s}" / "generalist_curves_general_long_final.json",
+                            HERE / f"general_long_final_fresh9001_s{s}" / "generalist_curves_general_long_final.json")
+                           for s in (0, 1, 2)],
+}
+
+
+def fresh_maps() -> None:
+    """The same trainings (seed, program and schedule) scored on 256 maps of another key chain
+    (``generalist_curves --maps-seed 9001``: their own oracle and sense and search): the check
+    that a recipe picked on the 777 maps keeps its figure on maps nobody chose it on."""
+    for name, pairs in FRESH.items():
+        pairs = [(a, b) for a, b in pairs if a.exists() and b.exists()]
+        if not pairs:
+            continue
+        print(f"\n{name} on fresh maps (key chain 9001, 256 maps), the same trainings as on chain 777:\n")
+        print("| seed | training metric equal | ratio on 777 | ratio on 9001 (± s.e.) | median, p90 on 9001 | "
+              "sense and search on 9001 | minus sense and search on 9001, paired by map |")
+        print("| --- | --- | --- | --- | --- | --- | --- |")
+        fresh, search = [], None
+        for a, b in pairs:
+            ra, rb = json.loads(a.read_text()), json.loads(b.read_text())
+            assert rb["heldout_map_seed"] == 9001 and ra.get("heldout_map_seed", 777) == 777
+            (ca,), (cb,) = ra["curves"], rb["curves"]
+            same = [p["train_final_bound_m"] for p in ca["points"]] == [p["train_final_bound_m"] for p in cb["points"]]
+            r = np.asarray(cb["points"][-1]["average"]["ratios"], np.float64)
+            search = np.asarray(rb["search_ratios"], np.float64)
+            q = stats.paired(r, search)
+            fresh.append(r.mean())
+            print(f"| {cb['seed']} | {'yes' if same else 'no'} | {final_ratios(a).mean():.3f} | {r.mean():.3f} ± "
+                  f"{stats.standard_error(r):.3f} | {np.median(r):.3f}, {np.percentile(r, 90):.3f} | {search.mean():.3f} | "
+                  f"{q['difference']:+.3f} ± {q['standard_error']:.3f} (p = {q['p']:.2g}) |")
+        fresh = np.asarray(fresh)
+        print(f"\nover seeds (n = {fresh.size}) on chain 9001: {fresh.mean():.3f} ± {stats.standard_error(fresh):.3f}")
 
 
 if __name__ == "__main__":
