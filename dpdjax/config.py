@@ -332,6 +332,14 @@ PRESETS["general_long_final"] = Preset(
     "general_long_final", dataclasses.replace(PRESETS["general_long"].config, shaping="terminal_bonus"),
     PRESETS["general_fast"].hparams,
     description="general_fast trained for 2,400 updates on the final bound's bonus (terminal_bonus)")
+# general_long_final with its learning rate annealed over the second half (lr_decay_start 0.5:
+# constant for 1,200 updates, then linear towards 0): its curves were still falling at the last
+# update, and the moving average alone cannot take out the constant rate's update-to-update
+# noise. The first 1,200 updates are general_long_final's (and general_final's) exactly.
+PRESETS["general_long_final_decay"] = Preset(
+    "general_long_final_decay", dataclasses.replace(PRESETS["general_long_final"].config, lr_decay_start=0.5),
+    PRESETS["general_fast"].hparams,
+    description="general_long_final with the learning rate annealed to 0 over the second half")
 # The same learner with a critic that reads the truth while training (an asymmetric
 # actor-critic, dpdjax.privileged): the policy still sees the observations alone.
 PRESETS["general_truth"] = Preset(

@@ -640,9 +640,16 @@ class LocationEnv:
         estimate; ``clear_level``: the previous :meth:`clear_level` (``measured_rise``; None at
         reset); ``memory``: the previous :meth:`snr_memory` (``snr_memory``; None at reset)."""
         feats = self._features(u, known, t, world)
+        level, best_snr, best_spot = self._memories(feats, known, estimate, clear_level, memory)
+        return self._observation(feats, known, estimate, world, level, (best_snr, best_spot))
+
+    def _memories(self, feats: Array, known: Scenario, estimate: Array, clear_level: Array | None,
+                  memory: Tuple[Array, Array] | None) -> Tuple[Array | None, Array | None, Array | None]:
+        """The clear level and the best SNR and spot (each None where its feature is off),
+        the previous ones (None at reset) updated with this interception's features ``feats``."""
         level = self._clear_level(feats, known, estimate, clear_level) if self.config.measured_rise else None
-        memory = self._snr_memory(feats, known, memory) if self.config.snr_memory else None
-        return self._observation(feats, known, estimate, world, level, memory)
+        best_snr, best_spot = self._snr_memory(feats, known, memory) if self.config.snr_memory else (None, None)
+        return level, best_snr, best_spot
 
     def _observation(self, feats: Array, known: Scenario, estimate: Array, world: World,
                      level: Array | None, memory: Tuple[Array, Array] | None) -> Observation:
@@ -676,8 +683,7 @@ class LocationEnv:
         estimate = self.locate(u, known, world)
         t = jnp.zeros((), jnp.int32)
         feats = self._features(u, known, t, world)
-        best_snr, best_spot = self._snr_memory(feats, known, None) if self.config.snr_memory else (None, None)
-        level = self._clear_level(feats, known, estimate, None) if self.config.measured_rise else None
+        level, best_snr, best_spot = self._memories(feats, known, estimate, None, None)
         state = EnvState(stations=stations, estimate=estimate, t=t, bound=self.true_bound(world, stations, truth),
                          clear_level=level, best_snr=best_snr, best_spot=best_spot)
         obs = self._observation(feats, known, estimate, world, level, (best_snr, best_spot))
@@ -700,8 +706,7 @@ class LocationEnv:
         bound = self.true_bound(world, stations, truth) if emitter_bounds is None else self.combine(emitter_bounds)
         previous = None if state.best_snr is None else (state.best_snr, state.best_spot)
         feats = self._features(u, known, t, world)
-        best_snr, best_spot = self._snr_memory(feats, known, previous) if self.config.snr_memory else (None, None)
-        level = self._clear_level(feats, known, estimate, state.clear_level) if self.config.measured_rise else None
+        level, best_snr, best_spot = self._memories(feats, known, estimate, state.clear_level, previous)
         new_state = EnvState(stations=stations, estimate=estimate, t=t, bound=bound,
                              clear_level=level, best_snr=best_snr, best_spot=best_spot)
         obs = self._observation(feats, known, estimate, world, level, (best_snr, best_spot))

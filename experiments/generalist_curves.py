@@ -3,7 +3,7 @@ the per-map oracle moves over training, against sense and search on the same map
 
     python -m experiments.generalist_curves --training general_fast --out DIR [--seeds 0 1]
         [--every 100] [--updates N] [--naive] [--preset {quick,paper}] [--cache CACHE] [--merge JSON ...]
-        [--maps-seed K]
+        [--maps-seed K] [--rescore JSON ...]
 
 Maps and methods are those of :mod:`experiments.generalization` (paper: its 256 held-out maps,
 key chain 777, the fixed evaluation starts and noise; the oracle by the same suite and budget,
@@ -26,7 +26,10 @@ sense and search, paired by map.
 
 ``--naive`` trains the naive agents (no message, as ``python -m dpdjax.train --no-comm``).
 ``--merge JSON ...`` trains nothing: it combines the seeds of earlier outputs of the same
-training preset and variant (e.g. one process per seed) into one table. Writes
+training preset and variant (e.g. one process per seed) into one table. ``--rescore JSON ...``
+trains nothing either: it scores the deployed policies saved beside earlier outputs on this
+run's maps (e.g. ``--maps-seed 9001`` for policies trained and scored on chain 777), each
+seed's curve reduced to that one point (its update, training time and training metric kept). Writes
 DIR/generalist_curves_<training>[_naive].{json,md,png} and, per trained seed, the deployed
 policy's parameters after the last update, DIR/generalist_curves_<training>[_naive]_s<seed>.msgpack
 (:func:`load_policy` reads them back, to score the same policy on other maps).
@@ -68,6 +71,8 @@ def _extra(p):
                    help="no training: merge the curves of earlier outputs (one training preset, the same maps)")
     p.add_argument("--updates", type=ranged(int, 1, None), default=None,
                    help="train this many updates instead of the preset's (>= 1; a schedule over n_updates follows it)")
+    p.add_argument("--rescore", nargs="+", default=[], metavar="JSON",
+                   help="no training: score the deployed policies saved beside earlier outputs on these maps")
     p.add_argument("--maps-seed", type=ranged(int, 0, None), default=HELDOUT_MAP_SEED,
                    help=f"key chain of the held-out maps (default {HELDOUT_MAP_SEED}, the experiment's; another "
                         "chain scores the same trainings on fresh maps)")
@@ -157,6 +162,34 @@ def merged(paths, training: str, oracle: np.ndarray, naive: bool) -> list:
     return [curves[s] for s in sorted(curves)]
 
 
+def rescored(paths, training: str, naive: bool, maps, key, oracle, search_ratio, emitters) -> list:
+    """The deployed policies saved beside earlier outputs of this experiment (``--rescore``;
+    the same training preset and variant) scored on ``maps``: one curve per seed, reduced to
+    its last point with the new score (under "average" or "params", as the output had it) and
+    its update, training time and training metric; ``rescored_from`` names the source."""
+    curves = {}
+    for path in paths:
+        with open(path) as f:
+            r = json.load(f)
+        if r.get("experiment") != NAME or r.get("training") != training or r.get("naive", False) != naive:
+            raise UsageError(f"--rescore: {path} is not a {NAME} output of --training {training}"
+                             f"{' --naive' if naive else ''}")
+        if r["n_maps"] != oracle.size:
+            raise UsageError(f"--rescore: {path} was scored on {r['n_maps']} maps, this preset has {oracle.size}")
+        for c in r["curves"]:
+            if c["seed"] in curves:
+                raise UsageError(f"--rescore: seed {c['seed']} is in two of the files")
+            config, params = load_policy(Path(path), c["seed"])
+            last = c["points"][-1]
+            point = {k: last[k] for k in ("update", "train_s", "train_final_bound_m")}
+            point["average" if "average" in last else "params"] = score(config, params, maps, key, oracle,
+                                                                        search_ratio, emitters)
+            curves[c["seed"]] = dict(seed=c["seed"], points=[point], train_wall_s=c["train_wall_s"],
+                                     rescored_from=str(path),
+                                     rescored_from_map_seed=r.get("heldout_map_seed", HELDOUT_MAP_SEED))
+    return [curves[s] for s in sorted(curves)]
+
+
 def table(result: dict) -> str:
     s = result["summary"]
     lines = [f"| seed | updates | training (s) | ratio to oracle | median | 90th pct | minus {SEARCH} (paired) | "
@@ -190,11 +223,12 @@ def plot(path, result: dict) -> None:
     ax = fig.subplots()
     for i, c in enumerate(result["curves"]):
         u = [p["update"] for p in c["points"]]
-        ax.plot(u, [p["params"]["ratio_mean"] for p in c["points"]], color=f"C{i}", lw=0.8, ls=":",
-                label=f"seed {c['seed']}: parameters")
+        if "params" in c["points"][0]:  # a rescored curve keeps the deployed policy alone
+            ax.plot(u, [p["params"]["ratio_mean"] for p in c["points"]], color=f"C{i}", lw=0.8, ls=":",
+                    marker="o", label=f"seed {c['seed']}: parameters")
         if "average" in c["points"][0]:
             ax.plot(u, [p["average"]["ratio_mean"] for p in c["points"]], color=f"C{i}", lw=1.5,
-                    label=f"seed {c['seed']}: moving average")
+                    marker="o", label=f"seed {c['seed']}: moving average")
     ax.axhline(result["summary"]["search_ratio_mean"], color="k", lw=1.0, label=SEARCH)
     ax.axhline(TARGET_RATIO, color="C3", lw=0.8, ls="--", label=f"target {TARGET_RATIO}")
     ax.set_xlabel("update")
@@ -225,8 +259,12 @@ def main(argv=None) -> dict:
         reference[label] = dict(in_low_snr=float(np.asarray(low).mean()), clumped_fraction=float(shared.mean()),
                                 bearing_gap_deg=float(gap.mean()))
     name = f"{NAME}_{args.training}" + ("_naive" if args.naive else "")
+    if args.merge and args.rescore:
+        raise UsageError("--merge and --rescore: give one of them")
     if args.merge:
         curves = merged(args.merge, args.training, oracle, args.naive)
+    elif args.rescore:
+        curves = rescored(args.rescore, args.training, args.naive, maps, key, oracle, search_ratio, emitters)
     else:
         curves = [curve(args.training, s, preset.n_static, args.every, maps, key, oracle, search_ratio, emitters,
                         args.updates, args.naive, save=out / f"{name}_s{s}.msgpack") for s in setup.seeds]
@@ -240,7 +278,7 @@ def main(argv=None) -> dict:
                    minus_search_paired=stats.paired(per_map, search_ratio))
     result = dict(cli.meta(preset, experiment=NAME, seeds_used=[c["seed"] for c in curves]), training=args.training,
                   heldout_map_seed=args.maps_seed,
-                  naive=args.naive,
+                  naive=args.naive, rescored=bool(args.rescore),
                   training_config=config_to_dict(training),
                   training_hparams=hparams_to_dict(PRESETS[args.training].hparams),
                   every=args.every, updates=args.updates, n_maps=preset.n_static, oracle_bound_m=oracle.tolist(),

@@ -117,6 +117,22 @@ def test_generalist_curves_score_the_policy_as_it_trains(tmp_path, cache, capsys
     with pytest.raises(UsageError, match="other maps"):
         gc.main(["--preset", "quick", "--training", "general_quick", "--out", str(tmp_path / "fm"), "--cache", str(cache),
                  "--merge", str(tmp_path / "generalist_curves_general_quick.json"), "--maps-seed", "4321"])
+    # --rescore: the policy saved after the chain-777 run, scored on chain 4321, is that run's
+    # policy on those maps (the same training): the training on chain 4321's final ratio, exactly
+    rs = gc.main(["--preset", "quick", "--training", "general_quick", "--out", str(tmp_path / "rs"), "--cache",
+                  str(cache), "--rescore", str(tmp_path / "generalist_curves_general_quick.json"), "--maps-seed", "4321"])
+    (rc,) = rs["curves"]
+    assert rs["rescored"] and rc["rescored_from_map_seed"] == 777 and [p["update"] for p in rc["points"]] == [10]
+    assert rc["points"][0]["params"]["ratios"] == f["curves"][0]["points"][-1]["params"]["ratios"]
+    assert rc["points"][0]["train_final_bound_m"] == c["points"][-1]["train_final_bound_m"]
+    assert rs["summary"]["ratio_mean"] == f["summary"]["ratio_mean"] != r["summary"]["ratio_mean"]
+    with pytest.raises(UsageError, match="general_fast"):
+        gc.main(["--preset", "quick", "--training", "general_fast", "--out", str(tmp_path / "rx"), "--cache", str(cache),
+                 "--rescore", str(tmp_path / "generalist_curves_general_quick.json")])
+    with pytest.raises(UsageError, match="one of them"):
+        gc.main(["--preset", "quick", "--training", "general_quick", "--out", str(tmp_path / "rx"), "--cache", str(cache),
+                 "--rescore", str(tmp_path / "generalist_curves_general_quick.json"),
+                 "--merge", str(tmp_path / "generalist_curves_general_quick.json")])
     # --merge: the same curves from the written file, nothing trained
     m = gc.main(["--preset", "quick", "--training", "general_quick", "--out", str(tmp_path / "m"), "--cache", str(cache),
                  "--merge", str(tmp_path / "generalist_curves_general_quick.json")])

@@ -45,9 +45,13 @@ RECIPES = {
                                      HERE / "general_long_s2" / "generalist_curves_general_long.json"],
     "general_long_final (2,400 updates, terminal bonus)": [
         HERE / f"general_long_final_s{s}" / "generalist_curves_general_long_final.json" for s in (0, 1, 2)],
+    "general_long_final_decay (the same, rate annealed over the second half)": [
+        HERE / f"general_long_final_decay_s{s}" / "generalist_curves_general_long_final_decay.json" for s in (0, 1, 2)],
 }
 # Pairs of recipes compared by Welch's test over seeds below the table (the later recipe minus the earlier).
-PAIRS = [("general_long (2,400 updates)", "general_long_final (2,400 updates, terminal bonus)")]
+PAIRS = [("general_long (2,400 updates)", "general_long_final (2,400 updates, terminal bonus)"),
+         ("general_long_final (2,400 updates, terminal bonus)",
+          "general_long_final_decay (the same, rate annealed over the second half)")]
 
 
 def main() -> None:
@@ -109,36 +113,51 @@ def against_table(per_map: dict) -> None:
               f"(p = {q['p']:.2g}) | {'yes' if below else 'no'} |")
 
 
-FRESH = {  # recipe -> (curve JSON on the held-out chain 777, the same training scored on chain 9001), per seed
-    "general_long_final": [(HERE / f"general_long_final_s{s}" / "generalist_curves_general_long_final.json",
-                            HERE / f"general_long_final_fresh9001_s{s}" / "generalist_curves_general_long_final.json")
-                           for s in (0, 1, 2)],
+FRESH = {  # recipe -> (curve JSONs on the held-out chain 777, the same trainings scored on chain 9001)
+    "general_long_final": (
+        [HERE / f"general_long_final_s{s}" / "generalist_curves_general_long_final.json" for s in (0, 1, 2)],
+        [HERE / f"general_long_final_fresh9001_s{s}" / "generalist_curves_general_long_final.json" for s in (0, 1, 2)]),
+    "general_long_final_decay": (
+        [HERE / f"general_long_final_decay_s{s}" / "generalist_curves_general_long_final_decay.json" for s in (0, 1, 2)],
+        [HERE / "general_long_final_decay_fresh9001" / "generalist_curves_general_long_final_decay.json"]),
 }
+
+
+def _curves(paths, chain: int) -> dict:
+    """seed -> (curve, the output's sense and search ratios) over the outputs that exist, all on ``chain``."""
+    out = {}
+    for path in paths:
+        if path.exists():
+            r = json.loads(path.read_text())
+            assert r.get("heldout_map_seed", 777) == chain, path
+            out.update({c["seed"]: (c, np.asarray(r["search_ratios"], np.float64)) for c in r["curves"]})
+    return out
 
 
 def fresh_maps() -> None:
     """The same trainings (seed, program and schedule) scored on 256 maps of another key chain
-    (``generalist_curves --maps-seed 9001``: their own oracle and sense and search): the check
-    that a recipe picked on the 777 maps keeps its figure on maps nobody chose it on."""
-    for name, pairs in FRESH.items():
-        pairs = [(a, b) for a, b in pairs if a.exists() and b.exists()]
-        if not pairs:
+    (``generalist_curves --maps-seed 9001``, or ``--rescore`` of the policies saved after the
+    chain-777 run: their own oracle and sense and search): the check that a recipe picked on
+    the 777 maps keeps its figure on maps nobody chose it on."""
+    for name, (paths_777, paths_9001) in FRESH.items():
+        a, b = _curves(paths_777, 777), _curves(paths_9001, 9001)
+        seeds = sorted(set(a) & set(b))
+        if not seeds:
             continue
         print(f"\n{name} on fresh maps (key chain 9001, 256 maps), the same trainings as on chain 777:\n")
         print("| seed | training metric equal | ratio on 777 | ratio on 9001 (± s.e.) | median, p90 on 9001 | "
               "sense and search on 9001 | minus sense and search on 9001, paired by map |")
         print("| --- | --- | --- | --- | --- | --- | --- |")
-        fresh, search = [], None
-        for a, b in pairs:
-            ra, rb = json.loads(a.read_text()), json.loads(b.read_text())
-            assert rb["heldout_map_seed"] == 9001 and ra.get("heldout_map_seed", 777) == 777
-            (ca,), (cb,) = ra["curves"], rb["curves"]
-            same = [p["train_final_bound_m"] for p in ca["points"]] == [p["train_final_bound_m"] for p in cb["points"]]
+        fresh = []
+        for seed in seeds:
+            (ca, _), (cb, search) = a[seed], b[seed]
+            metric = {p["update"]: p["train_final_bound_m"] for p in ca["points"]}
+            same = all(metric.get(p["update"]) == p["train_final_bound_m"] for p in cb["points"])
             r = np.asarray(cb["points"][-1]["average"]["ratios"], np.float64)
-            search = np.asarray(rb["search_ratios"], np.float64)
             q = stats.paired(r, search)
             fresh.append(r.mean())
-            print(f"| {cb['seed']} | {'yes' if same else 'no'} | {final_ratios(a).mean():.3f} | {r.mean():.3f} ± "
+            r777 = np.asarray(ca["points"][-1]["average"]["ratios"], np.float64).mean()
+            print(f"| {seed} | {'yes' if same else 'no'} | {r777:.3f} | {r.mean():.3f} ± "
                   f"{stats.standard_error(r):.3f} | {np.median(r):.3f}, {np.percentile(r, 90):.3f} | {search.mean():.3f} | "
                   f"{q['difference']:+.3f} ± {q['standard_error']:.3f} (p = {q['p']:.2g}) |")
         fresh = np.asarray(fresh)
