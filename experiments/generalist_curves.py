@@ -90,6 +90,12 @@ def score(config, params, maps, key, oracle, search_ratio, emitters) -> dict:
                 clumped_fraction=float(shared.mean()), bearing_gap_deg=float(gap.mean()), ratios=ratio.tolist())
 
 
+def deployed_score(point: dict) -> dict:
+    """A curve point's score of the deployed policy: the moving average's where the preset keeps
+    one, else the parameters' (a rescored point may hold only the one it was saved as)."""
+    return point["average"] if "average" in point else point["params"]
+
+
 def curve(name: str, seed: int, n_maps: int, every: int, maps, key, oracle, search_ratio, emitters,
           updates: int | None = None, naive: bool = False, save: Path | None = None) -> dict:
     """Train preset ``name`` (``updates`` of them: default the preset's; ``naive``: without
@@ -117,7 +123,7 @@ def curve(name: str, seed: int, n_maps: int, every: int, maps, key, oracle, sear
                      params=score(config, runner.params, maps, key, oracle, search_ratio, emitters))
         if runner.average is not None:
             point["average"] = score(config, runner.average, maps, key, oracle, search_ratio, emitters)
-        deployed = point.get("average", point["params"])
+        deployed = deployed_score(point)
         print(f"{name} seed {seed} update {point['update']} ({train_s:.0f} s): ratio {deployed['ratio_mean']:.3f} "
               f"± {deployed['ratio_se']:.3f}, minus sense and search "
               f"{deployed['minus_search_paired']['difference']:+.3f}", flush=True)
@@ -197,7 +203,7 @@ def table(result: dict) -> str:
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for c in result["curves"]:
         p = c["points"][-1]
-        d = p.get("average", p["params"])
+        d = deployed_score(p)
         q = d["minus_search_paired"]
         lines.append(f"| {c['seed']} | {p['update']} | {p['train_s']:.0f} | {d['ratio_mean']:.3f} ± {d['ratio_se']:.3f} | "
                      f"{d['ratio_median']:.3f} | {d['ratio_p90']:.3f} | {q['difference']:+.3f} ± {q['standard_error']:.3f} | "
@@ -268,7 +274,7 @@ def main(argv=None) -> dict:
     else:
         curves = [curve(args.training, s, preset.n_static, args.every, maps, key, oracle, search_ratio, emitters,
                         args.updates, args.naive, save=out / f"{name}_s{s}.msgpack") for s in setup.seeds]
-    finals = [c["points"][-1].get("average", c["points"][-1]["params"]) for c in curves]
+    finals = [deployed_score(c["points"][-1]) for c in curves]
     per_map = np.mean([f["ratios"] for f in finals], axis=0)
     summary = dict(n_seeds=len(curves), average=training.param_average > 0,
                    final_ratio_per_seed=[f["ratio_mean"] for f in finals],

@@ -126,6 +126,10 @@ def test_generalist_curves_score_the_policy_as_it_trains(tmp_path, cache, capsys
     assert rc["points"][0]["params"]["ratios"] == f["curves"][0]["points"][-1]["params"]["ratios"]
     assert rc["points"][0]["train_final_bound_m"] == c["points"][-1]["train_final_bound_m"]
     assert rs["summary"]["ratio_mean"] == f["summary"]["ratio_mean"] != r["summary"]["ratio_mean"]
+    # a rescored point of a preset with a moving average holds the average alone
+    assert gc.deployed_score({"average": {"ratio_mean": 1.0}}) == {"ratio_mean": 1.0}
+    assert gc.deployed_score({"params": {"ratio_mean": 2.0}, "average": {"ratio_mean": 1.0}}) == {"ratio_mean": 1.0}
+    assert gc.deployed_score(rc["points"][0]) is rc["points"][0]["params"]
     with pytest.raises(UsageError, match="general_fast"):
         gc.main(["--preset", "quick", "--training", "general_fast", "--out", str(tmp_path / "rx"), "--cache", str(cache),
                  "--rescore", str(tmp_path / "generalist_curves_general_quick.json")])
