@@ -335,7 +335,9 @@ PRESETS["general_long_final"] = Preset(
 # general_long_final with its learning rate annealed over the second half (lr_decay_start 0.5:
 # constant for 1,200 updates, then linear towards 0): its curves were still falling at the last
 # update, and the moving average alone cannot take out the constant rate's update-to-update
-# noise. The first 1,200 updates are general_long_final's (and general_final's) exactly.
+# noise. The first 1,200 updates are general_long_final's (and general_final's) exactly. Three
+# seeds: 1.110, 1.123, 1.075 on the 256 held-out maps (+0.004 +- 0.014 against the constant
+# rate, Welch p = 0.79, not significant) and 1.106 +- 0.005 on fresh maps (key chain 9001).
 PRESETS["general_long_final_decay"] = Preset(
     "general_long_final_decay", dataclasses.replace(PRESETS["general_long_final"].config, lr_decay_start=0.5),
     PRESETS["general_fast"].hparams,

@@ -149,16 +149,22 @@ def load_policy(json_path: Path, seed: int) -> tuple[TrainConfig, dict]:
     return config, serialization.msgpack_restore(path.read_bytes())
 
 
+def _output(path, flag: str, training: str, naive: bool) -> dict:
+    """An earlier output of this experiment read for ``flag``: it must be of ``training`` and
+    the variant ``naive``."""
+    with open(path) as f:
+        r = json.load(f)
+    if r.get("experiment") != NAME or r.get("training") != training or r.get("naive", False) != naive:
+        raise UsageError(f"{flag}: {path} is not a {NAME} output of --training {training}{' --naive' if naive else ''}")
+    return r
+
+
 def merged(paths, training: str, oracle: np.ndarray, naive: bool) -> list:
     """The curves of earlier outputs of this experiment (``--merge``): the same training preset
     and variant (``naive``) and the same maps (their oracle bounds), one entry per seed."""
     curves = {}
     for path in paths:
-        with open(path) as f:
-            r = json.load(f)
-        if r.get("experiment") != NAME or r.get("training") != training or r.get("naive", False) != naive:
-            raise UsageError(f"--merge: {path} is not a {NAME} output of --training {training}"
-                             f"{' --naive' if naive else ''}")
+        r = _output(path, "--merge", training, naive)
         if not np.allclose(r["oracle_bound_m"], oracle, rtol=1e-4):  # float32 rounding of a recomputed suite
             raise UsageError(f"--merge: {path} was scored on other maps or another oracle")
         for c in r["curves"]:
@@ -175,11 +181,7 @@ def rescored(paths, training: str, naive: bool, maps, key, oracle, search_ratio,
     its update, training time and training metric; ``rescored_from`` names the source."""
     curves = {}
     for path in paths:
-        with open(path) as f:
-            r = json.load(f)
-        if r.get("experiment") != NAME or r.get("training") != training or r.get("naive", False) != naive:
-            raise UsageError(f"--rescore: {path} is not a {NAME} output of --training {training}"
-                             f"{' --naive' if naive else ''}")
+        r = _output(path, "--rescore", training, naive)
         if r["n_maps"] != oracle.size:
             raise UsageError(f"--rescore: {path} was scored on {r['n_maps']} maps, this preset has {oracle.size}")
         for c in r["curves"]:
@@ -249,6 +251,8 @@ def plot(path, result: dict) -> None:
 def main(argv=None) -> dict:
     setup = cli.parse(__doc__.split("\n\n")[0], argv, seeds=True, presets=GENERALIZATION_PRESETS, extra=_extra)
     preset, out, args = setup.preset, setup.out, setup.args
+    if args.merge and args.rescore:
+        raise UsageError("--merge and --rescore: give one of them")
     check_same_maps(preset, args.training)
     training = PRESETS[args.training].config
     t0 = time.perf_counter()
@@ -265,8 +269,6 @@ def main(argv=None) -> dict:
         reference[label] = dict(in_low_snr=float(np.asarray(low).mean()), clumped_fraction=float(shared.mean()),
                                 bearing_gap_deg=float(gap.mean()))
     name = f"{NAME}_{args.training}" + ("_naive" if args.naive else "")
-    if args.merge and args.rescore:
-        raise UsageError("--merge and --rescore: give one of them")
     if args.merge:
         curves = merged(args.merge, args.training, oracle, args.naive)
     elif args.rescore:
