@@ -309,8 +309,10 @@ PRESETS["general_fast"] = Preset(
     dataclasses.replace(_PAPER_HPARAMS, lr=3e-3),
     description="general with paper_fast's learner, 1,200 updates and the parameters' average as the policy")
 # The same, trained twice as long: general_fast's curves were still falling at update 1,200
-# (seed 0: 1.163 there, 1.129 at 1,800); 2,400 updates should take ~22 minutes alone (663 s
-# measured for 1,200), inside the 30-minute budget (not yet timed alone).
+# (seed 0: 1.163 there, 1.129 at 1,800). 663 s measured for 1,200 updates on one day suggested
+# ~22 minutes for 2,400; general_long_final's learner, timed alone on another, ran 1.08
+# updates/s (~37 minutes for 2,400): the VM's speed moves, and 2,400 updates do not reliably
+# fit general's 30-minute budget.
 PRESETS["general_long"] = Preset(
     "general_long", dataclasses.replace(PRESETS["general_fast"].config, n_updates=2400),
     PRESETS["general_fast"].hparams, description="general_fast trained for 2,400 updates")
@@ -327,7 +329,8 @@ PRESETS["general_final"] = Preset(
 # general_fast's 1.163 +- 0.007 on the 256 held-out maps, and this one at 1.098 +- 0.001
 # (1.098, 1.101, 1.096; 1.111 and 1.112 for seeds 0 and 1 on 256 maps of another key chain;
 # docs/figures/generalization/curves/compare_recipes.md): the best
-# generalist so far, ~1 h per seed with three runs sharing the 2 cores (not timed alone).
+# generalist so far, ~1 h per seed with three runs sharing the 2 cores; alone, 981 updates in
+# 912 s (1.08 updates/s), so ~37 minutes for its 2,400: over general's 30-minute budget.
 PRESETS["general_long_final"] = Preset(
     "general_long_final", dataclasses.replace(PRESETS["general_long"].config, shaping="terminal_bonus"),
     PRESETS["general_fast"].hparams,

@@ -130,9 +130,13 @@ def test_generalist_curves_score_the_policy_as_it_trains(tmp_path, cache, capsys
     assert gc.deployed_score({"average": {"ratio_mean": 1.0}}) == {"ratio_mean": 1.0}
     assert gc.deployed_score({"params": {"ratio_mean": 2.0}, "average": {"ratio_mean": 1.0}}) == {"ratio_mean": 1.0}
     assert gc.deployed_score(rc["points"][0]) is rc["points"][0]["params"]
-    with pytest.raises(UsageError, match="general_fast"):
+    with pytest.raises(UsageError, match="--rescore: .* is not a generalist_curves output of --training general_fast$"):
         gc.main(["--preset", "quick", "--training", "general_fast", "--out", str(tmp_path / "rx"), "--cache", str(cache),
                  "--rescore", str(tmp_path / "generalist_curves_general_quick.json")])
+    with pytest.raises(UsageError, match="--rescore: .* is not a generalist_curves output of --training general_quick "
+                                         "--naive"):  # the agents with messages are not the naive variant
+        gc.main(["--preset", "quick", "--training", "general_quick", "--naive", "--out", str(tmp_path / "rx"),
+                 "--cache", str(cache), "--rescore", str(tmp_path / "generalist_curves_general_quick.json")])
     with pytest.raises(UsageError, match="one of them"):
         gc.main(["--preset", "quick", "--training", "general_quick", "--out", str(tmp_path / "rx"), "--cache", str(cache),
                  "--rescore", str(tmp_path / "generalist_curves_general_quick.json"),
