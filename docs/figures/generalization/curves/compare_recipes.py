@@ -47,11 +47,14 @@ RECIPES = {
         HERE / f"general_long_final_s{s}" / "generalist_curves_general_long_final.json" for s in (0, 1, 2)],
     "general_long_final_decay (the same, rate annealed over the second half)": [
         HERE / f"general_long_final_decay_s{s}" / "generalist_curves_general_long_final_decay.json" for s in (0, 1, 2)],
+    "general_long_final, naive agents (no message)": [
+        HERE / f"general_long_final_naive_s{s}" / "generalist_curves_general_long_final_naive.json" for s in (0, 1, 2)],
 }
 # Pairs of recipes compared by Welch's test over seeds below the table (the later recipe minus the earlier).
 PAIRS = [("general_long (2,400 updates)", "general_long_final (2,400 updates, terminal bonus)"),
          ("general_long_final (2,400 updates, terminal bonus)",
-          "general_long_final_decay (the same, rate annealed over the second half)")]
+          "general_long_final_decay (the same, rate annealed over the second half)"),
+         ("general_long_final, naive agents (no message)", "general_long_final (2,400 updates, terminal bonus)")]
 
 
 def main() -> None:
@@ -120,7 +123,13 @@ FRESH = {  # recipe -> (curve JSONs on the held-out chain 777, the same training
     "general_long_final_decay": (
         [HERE / f"general_long_final_decay_s{s}" / "generalist_curves_general_long_final_decay.json" for s in (0, 1, 2)],
         [HERE / "general_long_final_decay_fresh9001" / "generalist_curves_general_long_final_decay.json"]),
+    "general_long_final, naive agents": (
+        [HERE / f"general_long_final_naive_s{s}" / "generalist_curves_general_long_final_naive.json" for s in (0, 1, 2)],
+        [HERE / "general_long_final_naive_fresh9001" / "generalist_curves_general_long_final_naive.json"]),
 }
+# Pairs compared by Welch's test over seeds on chain 9001 (the later minus the earlier).
+FRESH_PAIRS = [("general_long_final", "general_long_final_decay"),
+               ("general_long_final, naive agents", "general_long_final")]
 
 
 def _curves(paths, chain: int) -> dict:
@@ -139,6 +148,7 @@ def fresh_maps() -> None:
     (``generalist_curves --maps-seed 9001``, or ``--rescore`` of the policies saved after the
     chain-777 run: their own oracle and sense and search): the check that a recipe picked on
     the 777 maps keeps its figure on maps nobody chose it on."""
+    per_seed = {}
     for name, (paths_777, paths_9001) in FRESH.items():
         a, b = _curves(paths_777, 777), _curves(paths_9001, 9001)
         seeds = sorted(set(a) & set(b))
@@ -160,8 +170,13 @@ def fresh_maps() -> None:
             print(f"| {seed} | {'yes' if same else 'no'} | {r777:.3f} | {r.mean():.3f} ± "
                   f"{stats.standard_error(r):.3f} | {np.median(r):.3f}, {np.percentile(r, 90):.3f} | {search.mean():.3f} | "
                   f"{q['difference']:+.3f} ± {q['standard_error']:.3f} (p = {q['p']:.2g}) |")
-        fresh = np.asarray(fresh)
+        fresh = per_seed[name] = np.asarray(fresh)
         print(f"\nover seeds (n = {fresh.size}) on chain 9001: {fresh.mean():.3f} ± {stats.standard_error(fresh):.3f}")
+    for a, b in FRESH_PAIRS:
+        if a in per_seed and b in per_seed:
+            w = stats.welch(per_seed[b], per_seed[a])
+            print(f"\non chain 9001, {b} minus {a}: {w['difference']:+.3f} ± {w['standard_error']:.3f}, Welch p = "
+                  f"{w['p']:.2g} ({per_seed[b].size} + {per_seed[a].size} seeds)")
 
 
 if __name__ == "__main__":
