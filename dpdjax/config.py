@@ -326,8 +326,8 @@ PRESETS["general_final"] = Preset(
     PRESETS["general_fast"].hparams, description="general_fast trained on the final bound's bonus (terminal_bonus)")
 # Both: general_long's 2,400 updates on general_final's final-bound bonus. Three seeds each
 # ended at 1.128 +- 0.004 (general_long) and 1.144 +- 0.006 (general_final) against
-# general_fast's 1.163 +- 0.007 on the 256 held-out maps, and this one at 1.098 +- 0.001
-# (1.098, 1.101, 1.096; 1.111, 1.112, 1.117 on 256 maps of another key chain;
+# general_fast's 1.163 +- 0.007 on the 256 held-out maps, and this one at 1.097 +- 0.001
+# (five seeds: 1.098, 1.101, 1.096, 1.093, 1.095; 1.106-1.117 on 256 maps of another key chain;
 # docs/figures/generalization/curves/compare_recipes.md): the best
 # generalist so far, ~1 h per seed with three runs sharing the 2 cores; alone, 981 updates in
 # 912 s (1.08 updates/s), so ~37 minutes for its 2,400: over general's 30-minute budget.

@@ -44,7 +44,7 @@ RECIPES = {
                                      HERE / "general_long_s1" / "generalist_curves_general_long.json",
                                      HERE / "general_long_s2" / "generalist_curves_general_long.json"],
     "general_long_final (2,400 updates, terminal bonus)": [
-        HERE / f"general_long_final_s{s}" / "generalist_curves_general_long_final.json" for s in (0, 1, 2)],
+        HERE / f"general_long_final_s{s}" / "generalist_curves_general_long_final.json" for s in range(5)],
     "general_long_final_decay (the same, rate annealed over the second half)": [
         HERE / f"general_long_final_decay_s{s}" / "generalist_curves_general_long_final_decay.json" for s in (0, 1, 2)],
     "general_long_final, naive agents (no message)": [
@@ -118,8 +118,9 @@ def against_table(per_map: dict) -> None:
 
 FRESH = {  # recipe -> (curve JSONs on the held-out chain 777, the same trainings scored on chain 9001)
     "general_long_final": (
-        [HERE / f"general_long_final_s{s}" / "generalist_curves_general_long_final.json" for s in (0, 1, 2)],
-        [HERE / f"general_long_final_fresh9001_s{s}" / "generalist_curves_general_long_final.json" for s in (0, 1, 2)]),
+        [HERE / f"general_long_final_s{s}" / "generalist_curves_general_long_final.json" for s in range(5)],
+        [HERE / f"general_long_final_fresh9001_s{s}" / "generalist_curves_general_long_final.json" for s in (0, 1, 2)]
+        + [HERE / "general_long_final_fresh9001_s34" / "generalist_curves_general_long_final.json"]),
     "general_long_final_decay": (
         [HERE / f"general_long_final_decay_s{s}" / "generalist_curves_general_long_final_decay.json" for s in (0, 1, 2)],
         [HERE / "general_long_final_decay_fresh9001" / "generalist_curves_general_long_final_decay.json"]),
