@@ -118,14 +118,14 @@ def against_table(per_map: dict) -> None:
 
 FRESH = {  # recipe -> (curve JSONs on the held-out chain 777, the same trainings scored on chain 9001)
     "general_long_final": (
-        [HERE / f"general_long_final_s{s}" / "generalist_curves_general_long_final.json" for s in range(5)],
+        RECIPES["general_long_final (2,400 updates, terminal bonus)"],
         [HERE / f"general_long_final_fresh9001_s{s}" / "generalist_curves_general_long_final.json" for s in (0, 1, 2)]
         + [HERE / "general_long_final_fresh9001_s34" / "generalist_curves_general_long_final.json"]),
     "general_long_final_decay": (
-        [HERE / f"general_long_final_decay_s{s}" / "generalist_curves_general_long_final_decay.json" for s in (0, 1, 2)],
+        RECIPES["general_long_final_decay (the same, rate annealed over the second half)"],
         [HERE / "general_long_final_decay_fresh9001" / "generalist_curves_general_long_final_decay.json"]),
     "general_long_final, naive agents": (
-        [HERE / f"general_long_final_naive_s{s}" / "generalist_curves_general_long_final_naive.json" for s in (0, 1, 2)],
+        RECIPES["general_long_final, naive agents (no message)"],
         [HERE / "general_long_final_naive_fresh9001" / "generalist_curves_general_long_final_naive.json"]),
 }
 # Pairs compared by Welch's test over seeds on chain 9001 (the later minus the earlier).
