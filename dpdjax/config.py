@@ -345,6 +345,16 @@ PRESETS["general_long_final_decay"] = Preset(
     "general_long_final_decay", dataclasses.replace(PRESETS["general_long_final"].config, lr_decay_start=0.5),
     PRESETS["general_fast"].hparams,
     description="general_long_final with the learning rate annealed to 0 over the second half")
+# general_long_final on 96 episodes per update instead of 128, in the same four minibatches
+# (of 24): the same number of Adam steps on three quarters of the samples. An update's two
+# halves, the rollout and the gradient steps, both cost about in proportion to the episodes on
+# 2 cores (a 64-episode minibatch takes 1.7x a 32-episode one, 2026-12-24), so an update takes
+# about 0.75x: a candidate for general's 30-minute budget that general_long_final misses by
+# a few minutes alone.
+PRESETS["general_lean"] = Preset(
+    "general_lean", dataclasses.replace(PRESETS["general_long_final"].config, n_envs=96),
+    PRESETS["general_fast"].hparams,
+    description="general_long_final on 96 episodes per update (four minibatches of 24)")
 # The same learner with a critic that reads the truth while training (an asymmetric
 # actor-critic, dpdjax.privileged): the policy still sees the observations alone.
 PRESETS["general_truth"] = Preset(

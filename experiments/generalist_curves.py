@@ -32,7 +32,8 @@ run's maps (e.g. ``--maps-seed 9001`` for policies trained and scored on chain 7
 seed's curve reduced to that one point (its update, training time and training metric kept). Writes
 DIR/generalist_curves_<training>[_naive].{json,md,png} and, per trained seed, the deployed
 policy's parameters after the last update, DIR/generalist_curves_<training>[_naive]_s<seed>.msgpack
-(:func:`load_policy` reads them back, to score the same policy on other maps).
+(:func:`experiments.runs.load_policy` reads them back, to score the same policy on other maps;
+``python -m experiments.generalization --policies JSON ...`` scores them beside every baseline).
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ import numpy as np
 from flax import serialization
 
 from dpdjax.cliutil import ranged, run_command
-from dpdjax.config import PRESETS, TrainConfig, config_from_dict, config_to_dict, hparams_to_dict
+from dpdjax.config import PRESETS, config_to_dict, hparams_to_dict
 from dpdjax.env import EnvParams
 from dpdjax.errors import UsageError
 from dpdjax.evaluation import HELDOUT_MAP_SEED, evaluate, heldout_worlds, run_sense_and_search
@@ -57,8 +58,9 @@ from dpdjax.train import init_runner, make_chunk, make_components
 from experiments import cli, stats
 from experiments.generalization import (GENERALIZATION_PRESETS, ORACLE, SEARCH, TARGET_RATIO, check_same_maps,
                                         geometry, suite_cached)
+from experiments.runs import CURVES_EXPERIMENT, load_policy
 
-NAME = "generalist_curves"
+NAME = CURVES_EXPERIMENT  # "generalist_curves": experiments.runs reads its saved policies
 
 
 def _extra(p):
@@ -132,21 +134,6 @@ def curve(name: str, seed: int, n_maps: int, every: int, maps, key, oracle, sear
         deployed = runner.params if runner.average is None else runner.average
         save.write_bytes(serialization.msgpack_serialize(jax.device_get(deployed)))
     return dict(seed=seed, points=points, train_wall_s=train_s)
-
-
-def load_policy(json_path: Path, seed: int) -> tuple[TrainConfig, dict]:
-    """The deployed policy of ``seed`` written beside an output ``json_path`` of this
-    experiment: (its training config, with ``eval_episodes`` the experiment's map count and
-    the variant's ``comm``, ready for :func:`dpdjax.evaluation.evaluate`; its parameters)."""
-    json_path = Path(json_path)
-    r = json.loads(json_path.read_text())
-    path = json_path.with_name(f"{json_path.stem}_s{seed}.msgpack")
-    if r.get("experiment") != NAME or not path.exists():
-        raise UsageError(f"{json_path}: no {NAME} policy of seed {seed} beside it ({path.name})")
-    config = config_from_dict(r["training_config"])
-    config = dataclasses.replace(config, eval_episodes=r["n_maps"], comm=config.comm and not r["naive"],
-                                 n_updates=config.n_updates if r["updates"] is None else r["updates"])
-    return config, serialization.msgpack_restore(path.read_bytes())
 
 
 def _output(path, flag: str, training: str, naive: bool) -> dict:

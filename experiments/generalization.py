@@ -1,7 +1,7 @@
 """Generalization: trained agents and every baseline on held-out maps none of them trained on.
 
     python -m experiments.generalization --preset {quick,paper} --out DIR [--runs RUNS] [--cache CACHE]
-        [--seeds 0 1 2] [--compare RUN_DIR ...] [--training PRESET]
+        [--seeds 0 1 2] [--compare RUN_DIR ...] [--training PRESET] [--policies JSON ...]
 
 Maps: ``n_static`` held-out maps of the training preset's distribution (paper: 256 maps of the
 ``general`` preset, random low-SNR regions, three of them cutting the ring of best positions,
@@ -14,7 +14,10 @@ Methods, all scored by the true map's bound after ``t_max`` steps:
   ``python -m dpdjax.train --preset general [--no-comm]`` writes there; a missing one is
   trained; quick: the ``general_quick`` preset vmapped over seeds, cached), greedy;
   ``--training PRESET`` trains them with another preset for the same maps instead (e.g.
-  ``general_fast``: ``RUNS/general_fast_{comm,naive}_s{seed}``);
+  ``general_fast``: ``RUNS/general_fast_{comm,naive}_s{seed}``); ``--policies JSON ...``
+  scores the deployed policies that :mod:`experiments.generalist_curves` saved beside those
+  outputs instead (of ``--training``, both variants; every saved seed, or those of
+  ``--seeds``), training nothing;
 * sense and search (:mod:`dpdjax.baselines.adaptive`: the agents' observations, moves, step
   budget, starts and noise) and the uniform random policy (same starts and noise);
 * placements with a model of the map and the true emitter: the oracle (projected gradient on
@@ -64,7 +67,7 @@ from dpdjax.plotting import new_figure, plot_map
 from experiments import cli, stats
 from experiments.presets import ExperimentPreset
 from experiments.rollouts import evaluate_run
-from experiments.runs import VARIANT_LABELS, load_trained
+from experiments.runs import VARIANT_LABELS, load_trained, policy_runs
 from experiments.suite_cache import suite_cached as cached_suite
 
 NAME = "generalization"
@@ -167,7 +170,9 @@ def table(result: dict) -> str:
     w, t = result["messages_vs_naive"], result["targets"]
     p = "n/a" if w["p"] is None else f"{w['p']:.3g}"
     lines += ["", f"{result['n_maps']} held-out maps (one episode each, {result['t_max']} steps, "
-              f"{result['n_stations']} stations); agents: mean over seeds {result['seeds']} on each map. "
+              f"{result['n_stations']} stations); agents: mean over seeds {result['seeds']} on each map"
+              + ("" if result.get("naive_seeds", result["seeds"]) == result["seeds"]
+                 else f" (naive agents: seeds {result['naive_seeds']})") + ". "
               "Standard errors over maps; paired differences are the method's ratio minus the agents' "
               "with messages on the same map.",
               "",
@@ -270,6 +275,30 @@ def _extra(p):
     p.add_argument("--training", default=None, choices=sorted(n for n, q in PRESETS.items() if q.config.random_worlds),
                    help="train the agents with this preset instead (the same maps; run directories "
                         "RUNS/<training>_{comm,naive}_s<seed>)")
+    p.add_argument("--policies", nargs="+", default=[], metavar="JSON",
+                   help="no training: the agents are the policies saved beside these generalist_curves outputs "
+                        "of --training (with messages and --naive)")
+
+
+def agent_runs(setup: cli.Setup, preset: ExperimentPreset) -> Dict[str, list]:
+    """The agents with messages and the naive agents: trained runs of ``preset.training`` for
+    the seeds, or (``--policies``) the saved policies of those outputs, all their seeds or
+    those of ``--seeds`` (each variant must have every one asked for)."""
+    if not setup.args.policies:
+        return {AGENTS: setup.trained("comm"), NAIVE: setup.trained("naive")}
+    saved = policy_runs(setup.args.policies, preset.training)
+    out = {}
+    for label, variant in ((AGENTS, "comm"), (NAIVE, "naive")):
+        runs = saved[variant]
+        if setup.args.seeds is not None:
+            have = {r.seed: r for r in runs}
+            missing = [s for s in setup.args.seeds if s not in have]
+            if missing:
+                raise UsageError(f"--policies: no saved policy of the {label} for seeds {missing} "
+                                 f"(saved: {sorted(have)})")
+            runs = [have[s] for s in setup.args.seeds]
+        out[label] = runs
+    return out
 
 
 def main(argv=None) -> dict:
@@ -278,7 +307,7 @@ def main(argv=None) -> dict:
     preset, out = with_training(setup.preset, setup.args.training), setup.out
     setup = setup._replace(preset=preset)
     t0 = time.perf_counter()
-    runs = {AGENTS: setup.trained("comm"), NAIVE: setup.trained("naive")}
+    runs = agent_runs(setup, preset)
     train = preset.train
     maps = heldout_worlds(preset.n_static, **train.map_kwargs)
     key = jax.random.PRNGKey(train.eval_seed)
@@ -335,8 +364,10 @@ def main(argv=None) -> dict:
     targets = dict(ratio=TARGET_RATIO, ratio_met=bool(methods[AGENTS]["ratio_mean"] <= TARGET_RATIO),
                    below_every_baseline=not not_below, not_below=not_below,
                    rule="agents' mean ratio lower than the baseline's by more than 2 paired standard errors")
-    result = dict(cli.meta(preset, experiment=NAME, seeds_used=list(setup.seeds)), n_maps=preset.n_static,
-                  n_stations=train.env.n_stations, t_max=train.env.t_max, seeds=list(setup.seeds),
+    seeds = [r.seed for r in runs[AGENTS]]
+    result = dict(cli.meta(preset, experiment=NAME, seeds_used=seeds), n_maps=preset.n_static,
+                  n_stations=train.env.n_stations, t_max=train.env.t_max, seeds=seeds,
+                  naive_seeds=[r.seed for r in runs[NAIVE]],
                   methods=methods, oracle_bound_m=oracle.tolist(), per_seed_ratio=per_seed_ratio,
                   messages_vs_naive=stats.welch(per_seed_ratio[AGENTS], per_seed_ratio[NAIVE]), targets=targets,
                   runs={k: [r.source for r in v] for k, v in runs.items()},

@@ -11,6 +11,9 @@ trained without the information-bottleneck term, ``HParams(ib_lambda=0)``).
   general for :mod:`experiments.generalization`) and ``CACHE/{training}_comm_noib_s{seed}``; a
   missing or unfinished one is trained or resumed with :func:`dpdjax.training_run.train_run`
   (:func:`train_run_dir`).
+* saved policies: the deployed policies that :mod:`experiments.generalist_curves` writes beside
+  its outputs (``DIR/generalist_curves_<training>[_naive]_s<seed>.msgpack``), read back by
+  :func:`load_policy` and, as TrainedRun records of both variants, by :func:`policy_runs`.
 """
 
 from __future__ import annotations
@@ -27,7 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from dpdjax.config import HParams, TrainConfig, config_to_dict, hparams_to_dict
+from dpdjax.config import HParams, TrainConfig, config_from_dict, config_to_dict, hparams_from_dict, hparams_to_dict
+from dpdjax.errors import UsageError
 from dpdjax.runio import (CHECKPOINTS, SUMMARY_FILE, atomic_write_json, jsonable, metrics_arrays, read_run,
                           normalize_run_config, read_run_config, run_config)
 from dpdjax.signals import interruptible, signal_name
@@ -133,6 +137,65 @@ def quick_runs(preset: ExperimentPreset, cache: Path) -> Dict[str, List[TrainedR
                                      metrics=metrics, train_wall_s=w["compile_s"] + w["run_s"],
                                      source=str(d / f"{v}_s{s}.msgpack")))
     return out
+
+
+# ---------------------------------------------------------------------------------------
+# SAVED POLICIES (experiments.generalist_curves)
+# ---------------------------------------------------------------------------------------
+CURVES_EXPERIMENT = "generalist_curves"  # the experiment that saves them (its NAME)
+
+
+def load_policy(json_path: Path, seed: int) -> Tuple[TrainConfig, dict]:
+    """The deployed policy of ``seed`` written beside an output ``json_path`` of
+    :mod:`experiments.generalist_curves`: (its training config, with ``eval_episodes`` the
+    experiment's map count and the variant's ``comm``, ready for
+    :func:`dpdjax.evaluation.evaluate`; its parameters)."""
+    json_path = Path(json_path)
+    r = json.loads(json_path.read_text())
+    path = json_path.with_name(f"{json_path.stem}_s{seed}.msgpack")
+    if r.get("experiment") != CURVES_EXPERIMENT or not path.exists():
+        raise UsageError(f"{json_path}: no {CURVES_EXPERIMENT} policy of seed {seed} beside it ({path.name})")
+    config = config_from_dict(r["training_config"])
+    config = dataclasses.replace(config, eval_episodes=r["n_maps"], comm=config.comm and not r["naive"],
+                                 n_updates=config.n_updates if r["updates"] is None else r["updates"])
+    return config, serialization.msgpack_restore(path.read_bytes())
+
+
+def policy_runs(paths: Sequence[str], training: str, flag: str = "--policies") -> Dict[str, List[TrainedRun]]:
+    """The policies saved beside outputs ``paths`` of :mod:`experiments.generalist_curves` as
+    TrainedRun records, variant -> runs in seed order: ``comm`` from outputs with messages,
+    ``naive`` from ``--naive`` ones. Every output must be of the training preset ``training``
+    and hold a saved policy for each of its seeds; a seed may appear once per variant. Their
+    ``metrics`` are empty (the curves hold the training metric at the scored updates) and
+    ``train_wall_s`` is the training time the curve recorded. A UsageError names ``flag``."""
+    found: Dict[str, Dict[int, TrainedRun]] = {"comm": {}, "naive": {}}
+    for path in paths:
+        try:
+            r = json.loads(Path(path).read_text())
+        except (OSError, ValueError) as e:
+            raise UsageError(f"{flag}: cannot read {path}: {e}") from None
+        if r.get("experiment") != CURVES_EXPERIMENT or r.get("training") != training:
+            raise UsageError(f"{flag}: {path} is not a {CURVES_EXPERIMENT} output of --training {training}")
+        variant = "naive" if r.get("naive", False) else "comm"
+        hp = hparams_from_dict(r["training_hparams"])
+        for c in r["curves"]:
+            seed = int(c["seed"])
+            if seed in found[variant]:
+                raise UsageError(f"{flag}: seed {seed} of the {VARIANT_LABELS[variant]} twice "
+                                 f"({found[variant][seed].source} and {path})")
+            try:
+                config, params = load_policy(Path(path), seed)
+            except UsageError as e:
+                raise UsageError(f"{flag}: {e}") from None
+            found[variant][seed] = TrainedRun(
+                variant=variant, seed=seed, config=config, hparams=hp, params=params, metrics={},
+                train_wall_s=float(c["train_wall_s"]),
+                source=str(Path(path).with_name(f"{Path(path).stem}_s{seed}.msgpack")))
+    for variant, runs in found.items():
+        if not runs:
+            raise UsageError(f"{flag}: no saved policy of the {VARIANT_LABELS[variant]} "
+                             f"(give outputs of --training {training}{' --naive' if variant == 'naive' else ''})")
+    return {v: [runs[s] for s in sorted(runs)] for v, runs in found.items()}
 
 
 # ---------------------------------------------------------------------------------------

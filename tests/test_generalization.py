@@ -2,6 +2,7 @@
 the model-based baselines on held-out maps, one table with statistics paired by map."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -156,6 +157,37 @@ def test_generalist_curves_score_the_policy_as_it_trains(tmp_path, cache, capsys
     assert run_command(gc.main, ["--preset", "quick", "--training", "paper_random", "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: --training: paper_random") and "\n" not in err, err
+    # experiments.generalization --policies: the saved policies (with messages and naive) scored
+    # beside every baseline, nothing trained; the agents' ratios are the curves' last ones (to
+    # rounding: the experiment compiles its evaluation with the quick preset's options)
+    nv = gc.main(["--preset", "quick", "--training", "general_quick", "--naive", "--seeds", "0", "--every", "10",
+                  "--out", str(tmp_path / "nv"), "--cache", str(cache)])
+    saved = [str(tmp_path / "generalist_curves_general_quick.json"),
+             str(tmp_path / "nv" / "generalist_curves_general_quick_naive.json")]
+    t = g.main(["--preset", "quick", "--training", "general_quick", "--out", str(tmp_path / "t"), "--cache", str(cache),
+                "--policies", *saved])
+    assert t["seeds"] == t["naive_seeds"] == [0] and t["training_preset"] == "general_quick"
+    np.testing.assert_allclose(t["methods"][g.AGENTS]["ratios"], last["ratios"], rtol=1e-5)
+    np.testing.assert_allclose(t["methods"][g.NAIVE]["ratios"], nv["curves"][0]["points"][-1]["params"]["ratios"],
+                               rtol=1e-5)
+    np.testing.assert_allclose(t["methods"][g.SEARCH]["ratios"], r["search_ratios"], rtol=1e-5)
+    assert t["oracle_bound_m"] == r["oracle_bound_m"]
+    assert t["runs"][g.AGENTS] == [str(tmp_path / "generalist_curves_general_quick_s0.msgpack")]
+    assert t["messages_vs_naive"]["n_a"] == t["messages_vs_naive"]["n_b"] == 1
+    for argv, words in (  # one-line errors naming the flag
+            (["--policies", saved[0]], "--policies: no saved policy of the naive agents"),
+            (["--policies", *saved, saved[0]], "--policies: seed 0 of the agents with messages twice"),
+            (["--policies", *saved, "--seeds", "0", "1"], r"--policies: no saved policy of the agents with messages "
+                                                          r"for seeds \[1\] \(saved: \[0\]\)$"),
+            (["--policies", str(tmp_path / "t" / "generalization.json")], "--policies: .* is not a generalist_curves "
+                                                                           "output of --training general_quick$"),
+            (["--policies", str(tmp_path / "rs" / "generalist_curves_general_quick.json"), saved[1]],
+             "--policies: .*: no generalist_curves policy of seed 0 beside it")):  # a rescored output saves none
+        capsys.readouterr()
+        assert run_command(g.main, ["--preset", "quick", "--training", "general_quick", "--out", str(tmp_path / "e"),
+                                    "--cache", str(cache), *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        assert re.match(f"error: {words}", err) and "\n" not in err, (words, err)
 
 
 def test_training_override_must_be_for_the_same_maps(tmp_path, capsys):
