@@ -2,15 +2,19 @@
 (rollout plus the VDN/IB actor-critic update), and the trainer's compile time.
 
     python -m benchmarks.train_throughput [--preset paper] [--updates 5] [--report-overhead]
+    python -m benchmarks.train_throughput --preset general_long_final --against general_lean [--rounds 3]
 
 :func:`measure` also serves ``benchmarks.sharding_speedup`` (episodes split over devices).
 ``--report-overhead`` times the chunk with and without the per-update host callback that moves
 the progress bar (:func:`progress_overhead`), alternating the two in one process.
+``--against PRESET`` times the two presets' compiled chunks alternately in one process
+(:func:`interleaved`): on a VM whose speed drifts, their ratio is steadier than two separate runs.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 
@@ -39,6 +43,32 @@ def measure(preset: str = "paper", updates: int = 5, n_devices: int = 1, repeats
                 device=str(jax.devices()[0]))
 
 
+def interleaved(presets, updates: int = 25, rounds: int = 3) -> dict:
+    """Seconds per update of each preset's compiled chunk of ``updates`` updates, the chunks
+    called alternately ``rounds`` times in this process (after one warm-up call each), the best
+    of each; ``ratio``: the first preset's seconds per update over each one's (> 1: faster than
+    the first)."""
+    fns = {}
+    for name in presets:
+        config, hp = PRESETS[name].config, PRESETS[name].hparams
+        runner = init_runner(make_components(config), jax.random.PRNGKey(0), hp)
+        fn = make_chunk(config, updates).lower(runner, hp).compile()
+        jax.block_until_ready(fn(runner, hp))
+        fns[name] = (fn, runner, hp, config)
+    best = {name: float("inf") for name in presets}
+    for _ in range(rounds):
+        for name, (fn, runner, hp, _) in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(runner, hp))
+            best[name] = min(best[name], time.perf_counter() - t0)
+    first = presets[0]
+    rows = [dict(preset=name, n_envs=fns[name][3].n_envs, s_per_update=best[name] / updates,
+                 env_steps_per_s=updates * fns[name][3].env_steps_per_update / best[name],
+                 ratio=best[first] / best[name]) for name in presets]
+    return dict(updates=updates, rounds=rounds, rows=rows, device=str(jax.devices()[0]),
+                loadavg=list(os.getloadavg()))
+
+
 def progress_overhead(preset: str = "paper", updates: int = 5, rounds: int = 8) -> dict:
     """Seconds of a compiled chunk without and with the per-update ``report`` callback (a no-op
     on the host), alternated ``rounds`` times in this process; the best of each and their ratio."""
@@ -63,7 +93,17 @@ def main():
     p.add_argument("--preset", choices=sorted(PRESETS), default="paper")
     p.add_argument("--updates", type=ranged(int, 1), default=5)
     p.add_argument("--report-overhead", action="store_true", help="time the per-update progress callback")
+    p.add_argument("--against", choices=sorted(PRESETS), default=None,
+                   help="time this preset's chunk alternately with --preset's, in this process")
+    p.add_argument("--rounds", type=ranged(int, 1), default=3, help="alternations for --against (>= 1)")
     a = p.parse_args()
+    if a.against is not None:
+        r = interleaved([a.preset, a.against], a.updates, a.rounds)
+        for row in r["rows"]:
+            print(f"{row['preset']}: {row['s_per_update']:.3f} s per update ({row['n_envs']} episodes, "
+                  f"{row['env_steps_per_s']:,.0f} env-steps/s), x{row['ratio']:.2f} against {a.preset}")
+        print(json.dumps(r))
+        return
     if a.report_overhead:
         r = progress_overhead(a.preset, a.updates)
         print(f"{r['preset']}: chunk of {r['updates']} updates {r['plain_s']:.2f} s without, {r['report_s']:.2f} s "

@@ -332,3 +332,19 @@ def test_heap_temporaries_stops_numpy_faulting_its_temporaries_in():
     assert faults("plain")[1] > 50 * 200  # ~257 faults an operation
     flag, n = faults("heap")
     assert flag == "True" and n < 500
+
+
+def test_train_throughput_interleaves_two_presets():
+    """benchmarks.train_throughput --against: both presets' compiled chunks timed alternately in
+    one process; the ratio is per update against the first preset (1 for itself)."""
+    from benchmarks.train_throughput import interleaved
+    from dpdjax.config import PRESETS
+    r = interleaved(["test", "quick"], updates=2, rounds=2)
+    assert [row["preset"] for row in r["rows"]] == ["test", "quick"] and r["rounds"] == 2
+    first, second = r["rows"]
+    assert first["ratio"] == 1.0 and second["ratio"] > 0
+    assert np.isclose(second["ratio"], first["s_per_update"] / second["s_per_update"])
+    for row in r["rows"]:
+        config = PRESETS[row["preset"]].config
+        assert row["n_envs"] == config.n_envs
+        assert np.isclose(row["env_steps_per_s"], config.env_steps_per_update / row["s_per_update"])

@@ -178,6 +178,7 @@ SCRIPT_FLAGS = [
     ("benchmarks.sharding_speedup", "--devices", "0", []),
     ("benchmarks.sharding_speedup", "--updates", "0", []),
     ("benchmarks.train_throughput", "--updates", "0", []),
+    ("benchmarks.train_throughput", "--rounds", "0", ["--against", "test"]),
     ("benchmarks.scaling", "--envs", "0", []),
     ("benchmarks.scaling", "--stations", "1", []),
     ("benchmarks.scaling", "--stations-envs", "0", []),

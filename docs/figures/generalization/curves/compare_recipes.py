@@ -49,12 +49,15 @@ RECIPES = {
         HERE / f"general_long_final_decay_s{s}" / "generalist_curves_general_long_final_decay.json" for s in (0, 1, 2)],
     "general_long_final, naive agents (no message)": [
         HERE / f"general_long_final_naive_s{s}" / "generalist_curves_general_long_final_naive.json" for s in (0, 1, 2)],
+    "general_lean (general_long_final on 96 episodes per update)": [
+        HERE / f"general_lean_s{s}" / "generalist_curves_general_lean.json" for s in (0, 1, 2)],
 }
 # Pairs of recipes compared by Welch's test over seeds below the table (the later recipe minus the earlier).
 PAIRS = [("general_long (2,400 updates)", "general_long_final (2,400 updates, terminal bonus)"),
          ("general_long_final (2,400 updates, terminal bonus)",
           "general_long_final_decay (the same, rate annealed over the second half)"),
-         ("general_long_final, naive agents (no message)", "general_long_final (2,400 updates, terminal bonus)")]
+         ("general_long_final, naive agents (no message)", "general_long_final (2,400 updates, terminal bonus)"),
+         ("general_long_final (2,400 updates, terminal bonus)", "general_lean (general_long_final on 96 episodes per update)")]
 
 
 def main() -> None:
@@ -127,10 +130,14 @@ FRESH = {  # recipe -> (curve JSONs on the held-out chain 777, the same training
     "general_long_final, naive agents": (
         RECIPES["general_long_final, naive agents (no message)"],
         [HERE / "general_long_final_naive_fresh9001" / "generalist_curves_general_long_final_naive.json"]),
+    "general_lean": (
+        RECIPES["general_lean (general_long_final on 96 episodes per update)"],
+        [HERE / "general_lean_fresh9001" / "generalist_curves_general_lean.json"]),
 }
 # Pairs compared by Welch's test over seeds on chain 9001 (the later minus the earlier).
 FRESH_PAIRS = [("general_long_final", "general_long_final_decay"),
-               ("general_long_final, naive agents", "general_long_final")]
+               ("general_long_final, naive agents", "general_long_final"),
+               ("general_long_final", "general_lean")]
 
 
 def _curves(paths, chain: int) -> dict:
