@@ -349,8 +349,10 @@ PRESETS["general_long_final_decay"] = Preset(
 # (of 24): the same number of Adam steps on three quarters of the samples. An update's two
 # halves, the rollout and the gradient steps, both cost about in proportion to the episodes on
 # 2 cores (a 64-episode minibatch takes 1.7x a 32-episode one, 2026-12-24), so an update takes
-# about 0.75x: a candidate for general's 30-minute budget that general_long_final misses by
-# a few minutes alone.
+# about 0.75x: a candidate for general's 30-minute budget. Measured: 0.513 against 0.732 s per
+# update (1.43x, the two chunks alternated in one process, 2026-12-24), but three seeds ended at
+# 1.120, 1.124, 1.105 on the 256 held-out maps, +0.020 +- 0.006 above general_long_final
+# (Welch p = 0.068, 3 + 5 seeds) and every seed above the 1.10 target: not kept as general.
 PRESETS["general_lean"] = Preset(
     "general_lean", dataclasses.replace(PRESETS["general_long_final"].config, n_envs=96),
     PRESETS["general_fast"].hparams,
