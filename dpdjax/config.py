@@ -311,8 +311,8 @@ PRESETS["general_fast"] = Preset(
 # The same, trained twice as long: general_fast's curves were still falling at update 1,200
 # (seed 0: 1.163 there, 1.129 at 1,800). 663 s measured for 1,200 updates on one day suggested
 # ~22 minutes for 2,400; general_long_final's learner, timed alone on another, ran 1.08
-# updates/s (~37 minutes for 2,400): the VM's speed moves, and 2,400 updates do not reliably
-# fit general's 30-minute budget.
+# updates/s (~37 minutes for 2,400) one morning and 28 min 37 s end to end that afternoon: the
+# VM's speed moves, and 2,400 updates fit general's 30-minute budget only just.
 PRESETS["general_long"] = Preset(
     "general_long", dataclasses.replace(PRESETS["general_fast"].config, n_updates=2400),
     PRESETS["general_fast"].hparams, description="general_fast trained for 2,400 updates")
@@ -329,8 +329,9 @@ PRESETS["general_final"] = Preset(
 # general_fast's 1.163 +- 0.007 on the 256 held-out maps, and this one at 1.097 +- 0.001
 # (five seeds: 1.098, 1.101, 1.096, 1.093, 1.095; 1.106-1.117 on 256 maps of another key chain;
 # docs/figures/generalization/curves/compare_recipes.md): the best
-# generalist so far, ~1 h per seed with three runs sharing the 2 cores; alone, 981 updates in
-# 912 s (1.08 updates/s), so ~37 minutes for its 2,400: over general's 30-minute budget.
+# generalist so far, ~1 h per seed with three runs sharing the 2 cores; alone, end to end,
+# 28 min 37 s (2026-12-24 13:03 UTC; 1,681 s of training), though a run alone earlier that day
+# went at a pace that projects to ~37 min: at general's 30-minute budget, not inside it with margin.
 PRESETS["general_long_final"] = Preset(
     "general_long_final", dataclasses.replace(PRESETS["general_long"].config, shaping="terminal_bonus"),
     PRESETS["general_fast"].hparams,
