@@ -251,7 +251,8 @@ def plot_ratios(path: Path, result: dict) -> None:
     ax.invert_yaxis()
     ax.set_xlabel("final bound / per-map oracle (box: quartiles; whiskers: 10th-90th pct; triangle: mean)",
                   fontsize=9)
-    ax.set_title(f"{result['n_maps']} held-out maps, {result['n_stations']} stations ({result['preset']} preset)")
+    ax.set_title(f"{result['n_maps']} held-out maps, {result['n_stations']} stations ({result['preset']} preset; "
+                 f"agents: {result.get('training_preset', '?')})")
     ax.legend(loc="lower right", fontsize=8)
     ax.grid(True, axis="x", which="both", alpha=0.3)
     fig.tight_layout()
