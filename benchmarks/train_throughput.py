@@ -43,6 +43,20 @@ def measure(preset: str = "paper", updates: int = 5, n_devices: int = 1, repeats
                 device=str(jax.devices()[0]))
 
 
+def alternated(calls: dict, rounds: int) -> dict:
+    """Best wall seconds of each zero-argument call in ``calls`` (name -> call), the calls made
+    one after another ``rounds`` times so that the machine's drift hits them alike; each call
+    is waited for, its host callbacks included (``jax.effects_barrier``)."""
+    best = {name: float("inf") for name in calls}
+    for _ in range(rounds):
+        for name, call in calls.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(call())
+            jax.effects_barrier()
+            best[name] = min(best[name], time.perf_counter() - t0)
+    return best
+
+
 def interleaved(presets, updates: int = 25, rounds: int = 3) -> dict:
     """Seconds per update of each preset's compiled chunk of ``updates`` updates, the chunks
     called alternately ``rounds`` times in this process (after one warm-up call each), the best
@@ -55,12 +69,7 @@ def interleaved(presets, updates: int = 25, rounds: int = 3) -> dict:
         fn = make_chunk(config, updates).lower(runner, hp).compile()
         jax.block_until_ready(fn(runner, hp))
         fns[name] = (fn, runner, hp, config)
-    best = {name: float("inf") for name in presets}
-    for _ in range(rounds):
-        for name, (fn, runner, hp, _) in fns.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(runner, hp))
-            best[name] = min(best[name], time.perf_counter() - t0)
+    best = alternated({name: (lambda f=f: f[0](f[1], f[2])) for name, f in fns.items()}, rounds)
     first = presets[0]
     rows = [dict(preset=name, n_envs=fns[name][3].n_envs, s_per_update=best[name] / updates,
                  env_steps_per_s=updates * fns[name][3].env_steps_per_update / best[name],
@@ -77,13 +86,7 @@ def progress_overhead(preset: str = "paper", updates: int = 5, rounds: int = 8) 
     calls = []
     plain = make_chunk(config, updates).lower(runner, hp).compile()
     reported = make_chunk(config, updates, report=lambda *a: calls.append(1)).lower(runner, hp).compile()
-    best = {"plain": float("inf"), "report": float("inf")}
-    for _ in range(rounds):
-        for name, fn in (("plain", plain), ("report", reported)):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(runner, hp))
-            jax.effects_barrier()
-            best[name] = min(best[name], time.perf_counter() - t0)
+    best = alternated({"plain": lambda: plain(runner, hp), "report": lambda: reported(runner, hp)}, rounds)
     return dict(preset=preset, updates=updates, rounds=rounds, plain_s=best["plain"], report_s=best["report"],
                 ratio=best["report"] / best["plain"], callbacks=len(calls), device=str(jax.devices()[0]))
 
