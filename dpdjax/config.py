@@ -282,32 +282,52 @@ PRESETS["paper_fast"] = Preset(
     description="the paper's scenario trained for time to quality, ~5 minutes on 2 cores")
 
 
-def _general_config(n_stations: int) -> TrainConfig:
-    # The generalist: the paper's stations and moves on a distribution of maps (random low-SNR
-    # regions, three of them cutting the ring of best positions, and a random emitter in the
-    # central half of the map), scored on held-out maps. The central station broadcasts its DPD
-    # estimate (EnvConfig.share_estimate) and each station sees its measured noise rise
+def _general_400_config(n_stations: int) -> TrainConfig:
+    # The generalist's task: the paper's stations and moves on a distribution of maps (random
+    # low-SNR regions, three of them cutting the ring of best positions, and a random emitter in
+    # the central half of the map), scored on held-out maps. The central station broadcasts its
+    # DPD estimate (EnvConfig.share_estimate) and each station sees its measured noise rise
     # (EnvConfig.measured_rise): the information the sense-and-search baseline
-    # (dpdjax.baselines.adaptive) has and uses; the environment runs its fast kernels.
+    # (dpdjax.baselines.adaptive) has and uses; the environment runs its fast kernels. Trained
+    # with the paper's learner for 400 updates: the first generalist recipe (general_400).
     base = _paper_config()
     env = dataclasses.replace(base.env, n_stations=n_stations, share_estimate=True, measured_rise=True).fast()
     return dataclasses.replace(base, env=env, random_worlds=True, random_emitter=True, ring_regions=3,
                                n_updates=400)
 
 
+def _general_config(n_stations: int) -> TrainConfig:
+    # The generalist as `general` trains it: the task of _general_400_config with paper_fast's
+    # learner (GRU / MLP width 32, one epoch in four minibatches, _GENERAL_HPARAMS' three times
+    # the learning rate), 2,400 updates on the final bound's bonus (shaping "terminal_bonus") and
+    # the parameters' moving average (rho 0.97) as the policy: the recipe general_long_final
+    # found best (docs/figures/generalization/curves/compare_recipes.md).
+    return dataclasses.replace(_general_400_config(n_stations), hidden=32, n_epochs=1, n_minibatches=4,
+                               n_updates=2400, param_average=0.97, shaping="terminal_bonus")
+
+
+_GENERAL_HPARAMS = dataclasses.replace(_PAPER_HPARAMS, lr=3e-3)
 GENERAL_PRESETS = {3: "general", 4: "general_l4", 5: "general_l5"}  # station count -> preset
-PRESETS.update({name: Preset(name, _general_config(L), _PAPER_HPARAMS,
-                             description=f"{L} stations on maps never seen: random regions and emitter")
+PRESETS.update({name: Preset(name, _general_config(L), _GENERAL_HPARAMS,
+                             description=f"{L} stations on maps never seen (random regions and emitter), 2,400 updates"
+                             + (", ~29 min alone on 2 cores" if L == 3 else ""))
                 for L, name in GENERAL_PRESETS.items()})
+# The first recipe, kept to reproduce the results trained with it (general, general_l4 and
+# general_l5 named it until 2026-12-24): the paper's learner (width 64, two epochs in two
+# minibatches, lr 1e-3) for 400 updates under exact shaping.
+GENERAL_400_PRESETS = {3: "general_400", 4: "general_l4_400", 5: "general_l5_400"}
+PRESETS.update({name: Preset(name, _general_400_config(L), _PAPER_HPARAMS,
+                             description=f"{L} stations on maps never seen, the first recipe: the paper's learner, 400 updates")
+                for L, name in GENERAL_400_PRESETS.items()})
 # The generalist trained the way paper_fast trains the paper's scenario: GRU / MLP width 32, one
 # epoch in four minibatches, three times the learning rate, and three times the updates (1,200),
 # with the parameters' moving average (rho 0.97) as the policy; about 2.5 times the updates per
-# second of general's learner.
+# second of general_400's learner.
 PRESETS["general_fast"] = Preset(
-    "general_fast", dataclasses.replace(PRESETS["general"].config, hidden=32, n_epochs=1, n_minibatches=4,
+    "general_fast", dataclasses.replace(PRESETS["general_400"].config, hidden=32, n_epochs=1, n_minibatches=4,
                                         n_updates=1200, param_average=0.97),
-    dataclasses.replace(_PAPER_HPARAMS, lr=3e-3),
-    description="general with paper_fast's learner, 1,200 updates and the parameters' average as the policy")
+    _GENERAL_HPARAMS,
+    description="general_400 with paper_fast's learner, 1,200 updates and the parameters' average as the policy")
 # The same, trained twice as long: general_fast's curves were still falling at update 1,200
 # (seed 0: 1.163 there, 1.129 at 1,800). 663 s measured for 1,200 updates on one day suggested
 # ~22 minutes for 2,400; general_long_final's learner, timed alone on another, ran 1.08
@@ -374,9 +394,9 @@ PRESETS["general_memory"] = Preset(
 # station may do what the rule does, and sees the rule's proposed move; learning has to find
 # where to depart from it.
 PRESETS["general_guided"] = Preset(
-    "general_guided", dataclasses.replace(PRESETS["general"].config, env=dataclasses.replace(
-        PRESETS["general"].config.env, rule_action=True)), _PAPER_HPARAMS,
-    description="general with the sense-and-search rule's move as one more action")
+    "general_guided", dataclasses.replace(PRESETS["general_400"].config, env=dataclasses.replace(
+        PRESETS["general_400"].config.env, rule_action=True)), _PAPER_HPARAMS,
+    description="general_400 with the sense-and-search rule's move as one more action")
 # The same, starting from the rule: the actor's initial logit of the rule action is 5, so the
 # initial policy takes it with probability 0.82 and the initial greedy policy is the rule.
 PRESETS["general_guided_prior"] = Preset(

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from dpdjax.config import HParams, TrainConfig, config_from_dict, config_to_dict, hparams_from_dict, hparams_to_dict
+from dpdjax.config import PRESETS, HParams, TrainConfig, config_from_dict, config_to_dict, hparams_from_dict, hparams_to_dict
 from dpdjax.errors import UsageError
 from dpdjax.runio import (CHECKPOINTS, SUMMARY_FILE, atomic_write_json, jsonable, metrics_arrays, read_run,
                           normalize_run_config, read_run_config, run_config)
@@ -250,7 +250,7 @@ def paper_run(preset: ExperimentPreset, variant: str, seed: int, *, runs: Path, 
     if not (directory / SUMMARY_FILE).exists():
         overrides = VARIANTS[variant][1]
         what = f"HParams({', '.join(f'{k}={v:g}' for k, v in overrides.items())}); " if overrides else ""
-        print(f"training {directory} ({what}~10 min on 2 cores; resumable)", flush=True)
+        print(f"training {directory} ({what}{PRESETS[preset.training].description}; resumable)", flush=True)
     train_run_dir(directory, variant_config(preset, variant), variant_hparams(preset, variant), seed,
                   preset=preset.training)
     return load_trained(directory, variant)

@@ -140,10 +140,22 @@ def test_config_validation_names_the_field():
             EnvConfig(**kwargs)
 
 
-@pytest.mark.parametrize("preset", sorted(__import__("dpdjax.config", fromlist=["PRESETS"]).PRESETS))
+def _presets_by_environment():
+    """One preset per distinct environment and world distribution (alphabetically first): the
+    observations depend on nothing else, and the learner-only variants (width, updates,
+    shaping) share their base's environment."""
+    from dpdjax.config import PRESETS
+    first = {}
+    for name in sorted(PRESETS):
+        cfg = PRESETS[name].config
+        first.setdefault((cfg.env, cfg.random_worlds, tuple(sorted(cfg.map_kwargs.items()))), name)
+    return sorted(first.values())
+
+
+@pytest.mark.parametrize("preset", _presets_by_environment())
 def test_no_preset_observes_the_truth(preset):
-    """For every training preset, on the worlds it trains on (the default map, or random maps
-    with a random emitter): the observations and the DPD tracker's estimate computed from the
+    """For every training preset's environment, on the worlds it trains on (the default map, or
+    random maps with a random emitter): the observations and the DPD tracker's estimate computed from the
     same intercepted statistics are identical whatever the true emitter, noise field and gains
     (another world's), and finite although the knowledge carries NaN placeholders."""
     from dpdjax.config import PRESETS
