@@ -196,6 +196,16 @@ def _map_for(run_config: TrainConfig, path) -> World:
     return world
 
 
+AGENTS, RANDOM_POLICY = "agents", "random policy"  # evaluate_run_dir's names beside the baselines
+
+
+def standard_error(x) -> float:
+    """Standard error of the mean of ``x`` over its entries (std with ddof=1 over sqrt(n); 0 for
+    one value)."""
+    x = np.asarray(x, np.float64).ravel()
+    return float(x.std(ddof=1) / np.sqrt(x.size)) if x.size > 1 else 0.0
+
+
 def evaluate_run_dir(run_dir: str, out: str, *, step: Optional[int] = None, episodes: Optional[int] = None,
                      map_path: Optional[str] = None, baselines: bool = True,
                      budget: SuiteBudget = EVALUATE_BUDGET, fast_compile: bool = False) -> dict:
@@ -212,7 +222,11 @@ def evaluate_run_dir(run_dir: str, out: str, *, step: Optional[int] = None, epis
     ``step``, ``seed``, ``preset``, ``map``, and with ``baselines`` ``oracle_bound_m`` (the
     oracle's mean bound), ``ratio_to_oracle`` (the policy's final bound over the oracle's,
     per map, then mean over episodes), ``baselines`` (name -> mean final bound, m),
-    ``baseline_ratios`` (name -> mean ratio to the oracle) and ``baseline_budget``; and
+    ``baseline_ratios`` (name -> mean ratio to the oracle), ``baseline_budget``,
+    ``ratio_to_oracle_se`` (its standard error over episodes), ``minus_agents`` (name -> the
+    method's ratio minus the policy's, paired by episode: ``difference``, ``standard_error``;
+    the baselines and ``"random policy"``) and ``per_episode_ratios`` (``"agents"``,
+    ``"random policy"`` and each baseline -> the [n] ratios to the oracle, episode by episode); and
     ``out/evaluation.png`` (the first episode's map, greedy trajectories of up to 8 episodes
     on it, and the oracle's geometry). Returns the JSON dict.
     """
@@ -237,11 +251,18 @@ def evaluate_run_dir(run_dir: str, out: str, *, step: Optional[int] = None, epis
                                                fast_compile=fast_compile)
         oracle = bounds[ORACLE]
         final = np.asarray(greedy.bounds[-1], np.float64)
-        result.update(oracle_bound_m=float(oracle.mean()), ratio_to_oracle=float((final / oracle).mean()),
+        ratios = {AGENTS: final / oracle, RANDOM_POLICY: np.asarray(rand.bounds[-1], np.float64) / oracle,
+                  **{k: np.asarray(v, np.float64) / oracle for k, v in bounds.items()}}
+        result.update(oracle_bound_m=float(oracle.mean()), ratio_to_oracle=float(ratios[AGENTS].mean()),
                       baselines={k: float(v.mean()) for k, v in bounds.items()},
-                      baseline_ratios={k: float((v / oracle).mean()) for k, v in bounds.items()},
-                      random_policy_ratio=float((np.asarray(rand.bounds[-1], np.float64) / oracle).mean()),
-                      baseline_budget=dataclasses.asdict(budget))
+                      baseline_ratios={k: float(ratios[k].mean()) for k in bounds},
+                      random_policy_ratio=float(ratios[RANDOM_POLICY].mean()),
+                      baseline_budget=dataclasses.asdict(budget),
+                      ratio_to_oracle_se=standard_error(ratios[AGENTS]),
+                      minus_agents={k: dict(difference=float((r - ratios[AGENTS]).mean()),
+                                            standard_error=standard_error(r - ratios[AGENTS]))
+                                    for k, r in ratios.items() if k != AGENTS},
+                      per_episode_ratios={k: [float(x) for x in r] for k, r in ratios.items()})
         geometries = {"oracle geometry": oracle_st[0]}
     os.makedirs(out, exist_ok=True)
     save_map(os.path.join(out, "evaluation.png"), world,

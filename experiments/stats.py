@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 from scipy import stats as scipy_stats
 
+from dpdjax.evaluation import standard_error  # one definition: dpdjax.evaluate's JSON reports it too
+
 FINAL_FRACTION = 0.1  # "final" values: the mean over the last 10% of updates
 
 
@@ -20,12 +22,6 @@ def mean_std(x, ddof: int = 0) -> dict:
     x = np.asarray(x, np.float64).ravel()
     return dict(mean=float(x.mean()), std=float(x.std(ddof=ddof)) if x.size > ddof else 0.0, n=int(x.size),
                 min=float(x.min()), max=float(x.max()))
-
-
-def standard_error(x) -> float:
-    """Standard error of the mean of ``x`` (std with ddof=1 over sqrt(n); 0 for one value)."""
-    x = np.asarray(x, np.float64).ravel()
-    return float(x.std(ddof=1) / np.sqrt(x.size)) if x.size > 1 else 0.0
 
 
 def mean_se(x) -> dict:

@@ -347,6 +347,18 @@ def test_evaluate_on_a_map_file(tiny_run, tmp_path):
     assert res["n_episodes"] == 4 and res["map"] == str(path)
     assert abs(res["ratio_to_oracle"] - res["final_bound_m"] / res["oracle_bound_m"]) < 1e-5 * res["ratio_to_oracle"]
     assert "sense and search (same starts)" in res["baselines"] and "circle rule" in res["baselines"]
+    # the per-episode ratios behind the means, the standard error and the paired differences
+    r = {k: np.asarray(v) for k, v in res["per_episode_ratios"].items()}
+    assert set(r) == {"agents", "random policy", *res["baselines"]} and all(v.shape == (4,) for v in r.values())
+    np.testing.assert_allclose(r["agents"].mean(), res["ratio_to_oracle"], rtol=1e-12)
+    np.testing.assert_allclose(r["agents"].std(ddof=1) / 2.0, res["ratio_to_oracle_se"], rtol=1e-12)
+    np.testing.assert_allclose(r["random policy"].mean(), res["random_policy_ratio"], rtol=1e-12)
+    np.testing.assert_array_equal(r["gradient (true world, oracle)"], 1.0)
+    for k, d in res["minus_agents"].items():
+        diff = r[k] - r["agents"]
+        np.testing.assert_allclose([d["difference"], d["standard_error"]], [diff.mean(), diff.std(ddof=1) / 2.0],
+                                   rtol=1e-12, err_msg=k)
+        np.testing.assert_allclose(r[k].mean(), res["baseline_ratios"].get(k, res["random_policy_ratio"]), rtol=1e-12)
     assert (tmp_path / "ev" / "evaluation.png").stat().st_size > 10_000
     assert json.loads((tmp_path / "ev" / "evaluation.json").read_text())["baselines"] == res["baselines"]
 
