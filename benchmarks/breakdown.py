@@ -42,7 +42,7 @@ from dpdjax.config import PRESETS
 from dpdjax import rng
 from dpdjax.env import FAST_KERNELS, EnvConfig, LocationEnv, random_rollout
 from dpdjax.runio import atomic_write_json
-from dpdjax.timing import best_of
+from dpdjax.timing import best_of, interleaved_best
 from dpdjax.train import (SAMPLE, compute_targets, gradient_step, init_carry, init_runner, make_chunk,
                           make_components, network_step, rollout)
 
@@ -143,12 +143,9 @@ def profile_candidates(n_envs: int, steps: int, repeats: int, env_config: EnvCon
              "normal draws of one step [2, L, J, M]: dpdjax.rng.normal (same numbers)": (
                  jax.jit(jax.vmap(lambda k: rng.normal(k, (2, L, J, M)))), keys)}
     key = jax.random.PRNGKey(1)
-    best = {}
-    for _ in range(repeats):  # interleaved rounds: load changes hit every candidate alike
-        for name, fn in programs.items():
-            best[name] = min(best.get(name, (float("inf"),) * 2), best_of(fn, key, repeats=1))
-        for name, (fn, arg) in draws.items():
-            best[name] = min(best.get(name, (float("inf"),) * 2), best_of(fn, arg, repeats=1))
+    # interleaved rounds (load changes hit every candidate alike), one timed call each per round
+    best = interleaved_best({**{name: (fn, (key,)) for name, fn in programs.items()},
+                             **{name: (fn, (arg,)) for name, (fn, arg) in draws.items()}}, rounds=repeats, repeats=1)
     ref = best["reference"][0]
     ref_draw = best[next(iter(draws))][0]
     rows = []

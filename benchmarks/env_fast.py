@@ -42,6 +42,7 @@ from dpdjax.cliutil import OneLineParser, ranged, run_command
 from dpdjax.config import PRESETS
 from dpdjax.env import FAST_KERNELS, LocationEnv, random_rollout
 from dpdjax.runio import atomic_write_json
+from dpdjax.timing import interleaved
 
 DEFAULT_OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "env_fast.json")
 
@@ -95,15 +96,10 @@ def measure(n_envs: int, steps: int, rounds: int, log: Callable[[str], None] = p
         jax.block_until_ready(compiled[name](key))  # the first run (allocations) is not timed
         compile_s[name] = time.perf_counter() - t0
         log(f"  n_envs={n_envs} {name}: compiled in {compile_s[name]:.1f} s")
-    times = {name: [] for name in compiled}
-    for r in range(rounds):
-        for name, f in compiled.items():
-            k = jax.random.PRNGKey(r + 1)
-            t0 = time.perf_counter()
-            jax.block_until_ready(f(k))
-            times[name].append(time.perf_counter() - t0)
+    rounds_s = interleaved({name: (lambda r, f=f: f(jax.random.PRNGKey(r + 1))) for name, f in compiled.items()}, rounds)
     rows = []
-    for name, ts in times.items():
+    for name, wall_cpu in rounds_s.items():
+        ts = [wall for wall, _ in wall_cpu]
         best = min(ts)
         rows.append(dict(program=name, n_envs=n_envs, steps=steps, best_s=best, round_s=ts,
                          compile_s=compile_s[name], env_steps_per_s=n_envs * steps / best,

@@ -66,7 +66,7 @@ from dpdjax.env import EnvConfig, EnvState, LocationEnv
 from dpdjax.estimator import DEFAULT_N_REFINE, DEFAULT_RESOLUTION, dpd_cost, estimate, grid_points
 from dpdjax.physics import World, sample_statistic, synthesize
 from dpdjax.runio import atomic_write_json
-from dpdjax.timing import best_of
+from dpdjax.timing import best_of, interleaved_best
 from dpdjax.train import init_runner, make_chunk, make_components
 
 GROUPS = ("crlb", "dpd", "env", "train")
@@ -135,19 +135,6 @@ def expected_rows(sizes: Sizes, groups=GROUPS) -> List[str]:
 # TIMING
 # ---------------------------------------------------------------------------------------
 INTERLEAVED_ROUNDS = 5  # rounds of interleaved_best for the rows whose two sides share the machine's state
-
-
-def interleaved_best(fns: Dict[str, tuple], *, rounds: int, repeats: int) -> Dict[str, tuple]:
-    """Best (wall, CPU) seconds of each ``name -> (fn, args)`` over ``rounds`` rounds that take
-    the functions in turn, ``repeats`` calls each (:func:`dpdjax.timing.best_of`): a drift of the
-    machine's speed, which on this VM moves a microsecond-scale call by tens of percent within a
-    minute, then falls on every side of a ratio."""
-    best = {k: (float("inf"), float("inf")) for k in fns}
-    for _ in range(rounds):
-        for k, (fn, args) in fns.items():
-            w, c = best_of(fn, *args, repeats=repeats)
-            best[k] = (min(best[k][0], w), min(best[k][1], c))
-    return best
 
 
 def jax_time(fn, *args, repeats: int) -> tuple:

@@ -23,7 +23,7 @@ import jax
 from dpdjax.cliutil import OneLineParser, ranged, run_command
 from dpdjax.config import PRESETS
 from dpdjax.sharding import episode_mesh, replicate
-from dpdjax.timing import best_of
+from dpdjax.timing import best_of, interleaved as interleaved_rounds
 from dpdjax.train import init_runner, make_chunk, make_components
 
 
@@ -45,16 +45,10 @@ def measure(preset: str = "paper", updates: int = 5, n_devices: int = 1, repeats
 
 def alternated(calls: dict, rounds: int) -> dict:
     """Best wall seconds of each zero-argument call in ``calls`` (name -> call), the calls made
-    one after another ``rounds`` times so that the machine's drift hits them alike; each call
-    is waited for, its host callbacks included (``jax.effects_barrier``)."""
-    best = {name: float("inf") for name in calls}
-    for _ in range(rounds):
-        for name, call in calls.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(call())
-            jax.effects_barrier()
-            best[name] = min(best[name], time.perf_counter() - t0)
-    return best
+    one after another ``rounds`` times so that the machine's drift hits them alike
+    (:func:`dpdjax.timing.interleaved`: each call waited for, its host callbacks included)."""
+    times = interleaved_rounds({name: (lambda r, call=call: call()) for name, call in calls.items()}, rounds)
+    return {name: min(wall for wall, _ in ts) for name, ts in times.items()}
 
 
 def interleaved(presets, updates: int = 25, rounds: int = 3) -> dict:

@@ -4,12 +4,16 @@
   compile and run seconds separately (experiments: outputs plus their cost).
 * :func:`best_of` times repeated calls after a warm-up and keeps the best wall and process-CPU
   seconds (benchmarks: steady-state throughput).
+* :func:`interleaved` and :func:`interleaved_best` time several programs in rounds that take
+  them in turn, so that the machine's drift (this 2-core VM's speed moves by tens of percent
+  within minutes) falls on every side of a ratio: the raw (wall, CPU) seconds of every call,
+  or the best of each after :func:`best_of` in every round.
 """
 
 from __future__ import annotations
 
 import time
-from typing import Any, Callable, Dict, Tuple
+from typing import Any, Callable, Dict, List, Mapping, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -56,3 +60,30 @@ def best_of(fn: Callable, *args, repeats: int = 5) -> Tuple[float, float]:
         jax.block_until_ready(fn(*args))
         wall, cpu = min(wall, time.perf_counter() - t0), min(cpu, time.process_time() - c0)
     return wall, cpu
+
+
+def interleaved(calls: Mapping[str, Callable[[int], Any]], rounds: int) -> Dict[str, List[Tuple[float, float]]]:
+    """(wall, process CPU) seconds of every call of each ``name -> call`` in ``calls``, over
+    ``rounds`` rounds that call each once in turn (``call(r)`` in round ``r``, e.g. to draw a
+    fresh key). Each call is waited for, its host callbacks included (``jax.effects_barrier``);
+    nothing is warmed up here: compile and warm the calls first."""
+    times: Dict[str, List[Tuple[float, float]]] = {name: [] for name in calls}
+    for r in range(rounds):
+        for name, call in calls.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            jax.block_until_ready(call(r))
+            jax.effects_barrier()
+            times[name].append((time.perf_counter() - t0, time.process_time() - c0))
+    return times
+
+
+def interleaved_best(fns: Mapping[str, tuple], *, rounds: int, repeats: int) -> Dict[str, Tuple[float, float]]:
+    """Best (wall, CPU) seconds of each ``name -> (fn, args)`` over ``rounds`` rounds that take
+    the functions in turn, :func:`best_of` ``repeats`` calls each (after its warm-up call); the
+    best wall and the best CPU time are each the minimum over all rounds."""
+    best = {k: (float("inf"), float("inf")) for k in fns}
+    for _ in range(rounds):
+        for k, (fn, args) in fns.items():
+            w, c = best_of(fn, *args, repeats=repeats)
+            best[k] = (min(best[k][0], w), min(best[k][1], c))
+    return best
