@@ -96,7 +96,8 @@ def measure(n_envs: int, steps: int, rounds: int, log: Callable[[str], None] = p
         jax.block_until_ready(compiled[name](key))  # the first run (allocations) is not timed
         compile_s[name] = time.perf_counter() - t0
         log(f"  n_envs={n_envs} {name}: compiled in {compile_s[name]:.1f} s")
-    rounds_s = interleaved({name: (lambda r, f=f: f(jax.random.PRNGKey(r + 1))) for name, f in compiled.items()}, rounds)
+    keys = [jax.random.PRNGKey(r + 1) for r in range(rounds)]  # made before the clock starts
+    rounds_s = interleaved({name: (lambda r, f=f: f(keys[r])) for name, f in compiled.items()}, rounds)
     rows = []
     for name, wall_cpu in rounds_s.items():
         ts = [wall for wall, _ in wall_cpu]

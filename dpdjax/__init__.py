@@ -11,7 +11,7 @@ Public API (re-exported here):
 
 Above the physics, one concept per module: env (the multi-agent environment), baselines
 (geometry optimisers), agents (networks, mixer, message, losses), config (TrainConfig, HParams,
-PRESETS), train (rollout, losses, updates), evaluation, runio (run directories), training_run
+PRESETS), train (rollout, losses, updates), evaluation, stats (its summary statistics), runio (run directories), training_run
 (one checkpointed run), cli (the dpdjax command), integrations (JaxMARL, PettingZoo). The
 design and its equations: docs/design.md.
 

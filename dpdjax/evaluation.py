@@ -29,6 +29,7 @@ from dpdjax.maps import read_map
 from dpdjax.physics import World
 from dpdjax.plotting import save_map
 from dpdjax.runio import atomic_write_json, read_run
+from dpdjax.stats import standard_error
 from dpdjax.timing import timed
 from dpdjax.train import GREEDY, RANDOM, Trajectory, broadcast_world, make_components, rollout
 
@@ -197,13 +198,6 @@ def _map_for(run_config: TrainConfig, path) -> World:
 
 
 AGENTS, RANDOM_POLICY = "agents", "random policy"  # evaluate_run_dir's names beside the baselines
-
-
-def standard_error(x) -> float:
-    """Standard error of the mean of ``x`` over its entries (std with ddof=1 over sqrt(n); 0 for
-    one value)."""
-    x = np.asarray(x, np.float64).ravel()
-    return float(x.std(ddof=1) / np.sqrt(x.size)) if x.size > 1 else 0.0
 
 
 def evaluate_run_dir(run_dir: str, out: str, *, step: Optional[int] = None, episodes: Optional[int] = None,

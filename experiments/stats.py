@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import stats as scipy_stats
 
-from dpdjax.evaluation import standard_error  # one definition: dpdjax.evaluate's JSON reports it too
+from dpdjax.stats import standard_error  # one definition: dpdjax.evaluate's JSON reports it too
 
 FINAL_FRACTION = 0.1  # "final" values: the mean over the last 10% of updates
 
