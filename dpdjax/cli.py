@@ -23,7 +23,7 @@ import jax
 from dpdjax.baselines.command import main as baselines_main
 from dpdjax.cliutil import INT32_SEED, check_ranges, one_line_errors, parse_flags
 from dpdjax.config import PRESETS, HParams, TrainConfig, get_preset
-from dpdjax.evaluation import evaluate_run_dir
+from dpdjax.evaluation import EVALUATE_BUDGET, evaluate_run_dir
 from dpdjax.signals import exit_status, interruptible, signal_name
 from dpdjax.systems import SYSTEMS
 from dpdjax.training_run import Stopped, train_run
@@ -149,9 +149,13 @@ class EvaluateArgs:
     """a map file (.json bumps or .npz noise grid, dpdjax.maps) to evaluate on (default: the run's held-out maps)"""
     baselines: bool = True
     """run the oracle and the baselines beside the policy (--no-baselines: faster; evaluation.json then has no oracle_bound_m / baselines)"""
+    gradient_starts: Optional[int] = None
+    """random starts of the gradient placements, the oracle on the true map and gradient on the empirical model (default 16; >= 1)"""
+    gradient_steps: Optional[int] = None
+    """projected Adam steps of each start of the gradient placements (default 200; >= 1)"""
 
 
-EVALUATE_RANGES = {"step": (1, None), "episodes": (1, None)}
+EVALUATE_RANGES = {"step": (1, None), "episodes": (1, None), "gradient_starts": (1, None), "gradient_steps": (1, None)}
 
 
 def evaluate_main(argv=None) -> int:
@@ -164,8 +168,10 @@ def evaluate_main(argv=None) -> int:
         return status
     with interruptible(), one_line_errors() as status:
         check_ranges(args, EVALUATE_RANGES)
+        budget = dataclasses.replace(EVALUATE_BUDGET, **{field: value for field, value in (
+            ("n_starts", args.gradient_starts), ("steps", args.gradient_steps)) if value is not None})
         result = evaluate_run_dir(args.run, args.out, step=args.step, episodes=args.episodes, map_path=args.map,
-                                  baselines=args.baselines)
+                                  baselines=args.baselines, budget=budget)
         oracle = (f", oracle {result['oracle_bound_m']:.3f} m, ratio to the oracle {result['ratio_to_oracle']:.3f}"
                   if "oracle_bound_m" in result else "")
         print(f"final bound {result['final_bound_m']:.3f} m over {result['n_episodes']} episodes "

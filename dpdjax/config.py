@@ -310,7 +310,7 @@ _GENERAL_HPARAMS = dataclasses.replace(_PAPER_HPARAMS, lr=3e-3)
 GENERAL_PRESETS = {3: "general", 4: "general_l4", 5: "general_l5"}  # station count -> preset
 PRESETS.update({name: Preset(name, _general_config(L), _GENERAL_HPARAMS,
                              description=f"{L} stations on maps never seen (random regions and emitter), 2,400 updates"
-                             + (", ~29 min alone on 2 cores" if L == 3 else ""))
+                             + (", 29-39 min alone on 2 cores" if L == 3 else ""))
                 for L, name in GENERAL_PRESETS.items()})
 # The first recipe, kept to reproduce the results trained with it (general, general_l4 and
 # general_l5 named it until 2026-12-24): the paper's learner (width 64, two epochs in two
@@ -351,7 +351,9 @@ PRESETS["general_final"] = Preset(
 # docs/figures/generalization/curves/compare_recipes.md): the best
 # generalist so far, ~1 h per seed with three runs sharing the 2 cores; alone, end to end,
 # 28 min 37 s (2026-12-24 13:03 UTC; 1,681 s of training), though a run alone earlier that day
-# went at a pace that projects to ~37 min: at general's 30-minute budget, not inside it with margin.
+# went at a pace that projects to ~37 min, and `--preset general` (the same program, the same
+# parameters bit for bit) took 39 min 18 s at 15:58 UTC: inside general's 30-minute budget on
+# the VM's faster hours only.
 PRESETS["general_long_final"] = Preset(
     "general_long_final", dataclasses.replace(PRESETS["general_long"].config, shaping="terminal_bonus"),
     PRESETS["general_fast"].hparams,
