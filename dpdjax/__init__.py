@@ -11,9 +11,9 @@ Public API (re-exported here):
 
 Above the physics, one concept per module: env (the multi-agent environment), baselines
 (geometry optimisers), agents (networks, mixer, message, losses), config (TrainConfig, HParams,
-PRESETS), train (rollout, losses, updates), evaluation, stats (its summary statistics), runio (run directories), training_run
-(one checkpointed run), cli (the dpdjax command), integrations (JaxMARL, PettingZoo). The
-design and its equations: docs/design.md.
+PRESETS), train (rollout, losses, updates), evaluation, stats (its summary statistics), runio
+(run directories), training_run (one checkpointed run), cli (the dpdjax command), integrations
+(JaxMARL, PettingZoo). The design and its equations: docs/design.md.
 
 XLA's defaults stand unless asked otherwise: ``DPDJAX_NO_YNN_FUSIONS=1`` makes this import turn
 off XLA:CPU's YNNPACK fusions for the whole process (``dpdjax.xla_options``, which says where
