@@ -161,11 +161,26 @@ def load_policy(json_path: Path, seed: int) -> Tuple[TrainConfig, dict]:
     return config, serialization.msgpack_restore(path.read_bytes())
 
 
+def same_training(output: dict, training: str) -> bool:
+    """Whether a :mod:`experiments.generalist_curves` output was trained by preset ``training``:
+    under that name, or under another name with that preset's TrainConfig and HParams (a preset
+    renamed or defined twice trains the same program, e.g. ``general`` and
+    ``general_long_final``)."""
+    if output.get("training") == training:
+        return True
+    try:
+        config = config_from_dict(output["training_config"])
+        hp = hparams_from_dict(output["training_hparams"])
+    except (KeyError, TypeError, ValueError):
+        return False
+    return config == PRESETS[training].config and hp == PRESETS[training].hparams
+
+
 def policy_runs(paths: Sequence[str], training: str, flag: str = "--policies") -> Dict[str, List[TrainedRun]]:
     """The policies saved beside outputs ``paths`` of :mod:`experiments.generalist_curves` as
     TrainedRun records, variant -> runs in seed order: ``comm`` from outputs with messages,
     ``naive`` from ``--naive`` ones. Every output must be of the training preset ``training``
-    and hold a saved policy for each of its seeds; a seed may appear once per variant. Their
+    (:func:`same_training`) and hold a saved policy for each of its seeds; a seed may appear once per variant. Their
     ``metrics`` are empty (the curves hold the training metric at the scored updates) and
     ``train_wall_s`` is the training time the curve recorded. A UsageError names ``flag``."""
     found: Dict[str, Dict[int, TrainedRun]] = {"comm": {}, "naive": {}}
@@ -174,7 +189,7 @@ def policy_runs(paths: Sequence[str], training: str, flag: str = "--policies") -
             r = json.loads(Path(path).read_text())
         except (OSError, ValueError) as e:
             raise UsageError(f"{flag}: cannot read {path}: {e}") from None
-        if r.get("experiment") != CURVES_EXPERIMENT or r.get("training") != training:
+        if r.get("experiment") != CURVES_EXPERIMENT or not same_training(r, training):
             raise UsageError(f"{flag}: {path} is not a {CURVES_EXPERIMENT} output of --training {training}")
         variant = "naive" if r.get("naive", False) else "comm"
         hp = hparams_from_dict(r["training_hparams"])

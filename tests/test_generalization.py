@@ -188,6 +188,26 @@ def test_generalist_curves_score_the_policy_as_it_trains(tmp_path, cache, capsys
                                     "--cache", str(cache), *argv]) == 2
         err = capsys.readouterr().err.strip()
         assert re.match(f"error: {words}", err) and "\n" not in err, (words, err)
+    # an output saved under another preset name with the same TrainConfig and HParams is the same
+    # training (as general and general_long_final); one whose config differs is refused
+    import shutil
+    from dpdjax.errors import UsageError
+    from experiments.runs import policy_runs
+    for label, edit, accepted in (("renamed", {}, True), ("other", {"hidden": 7}, False)):
+        d = tmp_path / label
+        d.mkdir()
+        out = json.loads(open(saved[0]).read())
+        out["training"] = "general_quick_under_another_name"
+        out["training_config"] = dict(out["training_config"], **edit)
+        (d / "generalist_curves_general_quick.json").write_text(json.dumps(out))
+        shutil.copy(tmp_path / "generalist_curves_general_quick_s0.msgpack", d)
+        paths = [str(d / "generalist_curves_general_quick.json"), saved[1]]
+        if accepted:
+            found = policy_runs(paths, "general_quick")
+            assert [run.seed for run in found["comm"]] == [0] and [run.seed for run in found["naive"]] == [0]
+        else:
+            with pytest.raises(UsageError, match="--policies: .* is not a generalist_curves output of --training general_quick$"):
+                policy_runs(paths, "general_quick")
 
 
 def test_training_override_must_be_for_the_same_maps(tmp_path, capsys):
