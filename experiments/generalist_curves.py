@@ -58,7 +58,7 @@ from dpdjax.train import init_runner, make_chunk, make_components
 from experiments import cli, stats
 from experiments.generalization import (GENERALIZATION_PRESETS, ORACLE, SEARCH, TARGET_RATIO, check_same_maps,
                                         geometry, suite_cached)
-from experiments.runs import CURVES_EXPERIMENT, load_policy
+from experiments.runs import CURVES_EXPERIMENT, load_policy, same_training
 
 NAME = CURVES_EXPERIMENT  # "generalist_curves": experiments.runs reads its saved policies
 
@@ -137,11 +137,11 @@ def curve(name: str, seed: int, n_maps: int, every: int, maps, key, oracle, sear
 
 
 def _output(path, flag: str, training: str, naive: bool) -> dict:
-    """An earlier output of this experiment read for ``flag``: it must be of ``training`` and
-    the variant ``naive``."""
+    """An earlier output of this experiment read for ``flag``: it must be of ``training``
+    (:func:`experiments.runs.same_training`) and the variant ``naive``."""
     with open(path) as f:
         r = json.load(f)
-    if r.get("experiment") != NAME or r.get("training") != training or r.get("naive", False) != naive:
+    if r.get("experiment") != NAME or not same_training(r, training) or r.get("naive", False) != naive:
         raise UsageError(f"{flag}: {path} is not a {NAME} output of --training {training}{' --naive' if naive else ''}")
     return r
 
