@@ -180,9 +180,10 @@ def policy_runs(paths: Sequence[str], training: str, flag: str = "--policies") -
     """The policies saved beside outputs ``paths`` of :mod:`experiments.generalist_curves` as
     TrainedRun records, variant -> runs in seed order: ``comm`` from outputs with messages,
     ``naive`` from ``--naive`` ones. Every output must be of the training preset ``training``
-    (:func:`same_training`) and hold a saved policy for each of its seeds; a seed may appear once per variant. Their
-    ``metrics`` are empty (the curves hold the training metric at the scored updates) and
-    ``train_wall_s`` is the training time the curve recorded. A UsageError names ``flag``."""
+    (:func:`same_training`) and hold a saved policy for each of its seeds; a seed may appear
+    once per variant. Their ``metrics`` are empty (the curves hold the training metric at the
+    scored updates) and ``train_wall_s`` is the training time the curve recorded. A UsageError
+    names ``flag``."""
     found: Dict[str, Dict[int, TrainedRun]] = {"comm": {}, "naive": {}}
     for path in paths:
         try:
