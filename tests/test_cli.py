@@ -158,6 +158,8 @@ SCRIPT_FLAGS = [
     ("experiments.generalist_curves", "--maps-seed", "-1", ["--preset", "quick", "--training", "general_quick"]),
     ("benchmarks.breakdown", "--n-envs", "0", []),
     ("benchmarks.breakdown", "--repeats", "-1", []),
+    ("benchmarks.tracker_sums", "--updates", "0", []),
+    ("benchmarks.tracker_sums", "--rounds", "0", []),
     ("benchmarks.env_throughput", "--n-envs", "0", []),
     ("benchmarks.env_throughput", "--steps", "0", []),
     ("benchmarks.env_fast", "--n-envs", "0", []),

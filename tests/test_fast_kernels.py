@@ -233,3 +233,28 @@ def test_horner_reset_search_finds_the_fft_search_estimate():
     est = lambda cfg: jax.jit(jax.vmap(LocationEnv(cfg).reset, in_axes=(0, None)))(keys, params)[1].estimate
     d = jnp.linalg.norm(est(dataclasses.replace(base, reset_search="horner")) - est(base), axis=-1)
     assert float(jnp.median(d)) < 1e-2 and float(jnp.mean(d < 1.0)) >= 0.99, (float(jnp.median(d)), float(jnp.max(d)))
+
+
+def test_stored_horner_sums_change_nothing_but_the_program(monkeypatch):
+    """The tracker's Horner sums stored once (dpdjax.estimator._stored) give the Newton step
+    and its gradient of the former program (sums recomputed per derivative entry) to float32
+    rounding: the stored form stays differentiable in reverse mode."""
+    from dpdjax import estimator
+    env = LocationEnv(EnvConfig().fast())
+    params = env.default_params()
+    world = params.world
+    _, state = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(0), 4), params)
+    truth = jax.vmap(world.scenario)(state.stations)
+    u, known = jax.vmap(env.sense, (0, None, 0))(jax.random.split(jax.random.PRNGKey(2), 4), world, truth)
+    start = state.estimate + jnp.array([40.0, -25.0])
+    f = lambda est: jnp.sum(jax.vmap(env.track, (0, 0, 0, None))(u, known, est, world))
+    out = {}
+    for store in (False, True):
+        monkeypatch.setattr(estimator, "_STORE_SUMS", store)
+        out[store] = (jax.jit(jax.vmap(env.track, (0, 0, 0, None)))(u, known, start, world),
+                      jax.jit(jax.grad(f))(start))
+    moved = np.abs(np.asarray(out[True][0] - start)).max()
+    assert moved > 1.0  # the step does something
+    for a, b in zip(out[False], out[True]):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-3)
+    assert np.abs(np.asarray(out[True][1])).max() > 0
