@@ -274,32 +274,16 @@ def neg_log_cost_derivatives(u: Array, scenario: Scenario, p: Array, trig: str =
 _STORE_SUMS = True  # see _stored; False: the former program (benchmarks compare the two)
 
 
-def _stored(values: Tuple[Array, ...], never: Array) -> Tuple[Array, ...]:
-    """``values`` unchanged, computed once and stored before their consumers read them.
+def _stored(values: Tuple[Array, ...]) -> Tuple[Array, ...]:
+    """``values`` unchanged, computed once and stored before their consumers read them
+    (:func:`dpdjax.fusion.materialized`).
 
     XLA's CPU backend fuses elementwise producers into every consumer and evaluates them once
     per output element of that consumer: the unrolled Horner chains of
     :func:`_neg_log_derivatives_from` were evaluated once per entry of the Hessian [2, 2], of
-    the gradient [2] and for the cost, seven times where once does. A ``while`` loop is a
-    boundary fusion does not cross, and its trip count here, 1 + ``never`` (a traced bool
-    that is always False), is one XLA cannot fold away; ``jax.lax.optimization_barrier`` is
-    not such a boundary on this backend. The loop runs once and returns ``values`` exactly;
-    derivatives pass through it as through the identity (a custom JVP: a ``while`` loop with
-    a traced count could not be differentiated in reverse mode)."""
-    if not _STORE_SUMS:
-        return values
-    return _store_once(tuple(values), 1 + never.astype(jnp.int32))
-
-
-@jax.custom_jvp
-def _store_once(values: Tuple[Array, ...], trips: Array) -> Tuple[Array, ...]:
-    return jax.lax.fori_loop(0, trips, lambda i, acc: values, tuple(jnp.zeros_like(v) for v in values))
-
-
-@_store_once.defjvp
-def _store_once_jvp(primals, tangents):
-    values, trips = primals
-    return _store_once(values, trips), tangents[0]
+    the gradient [2] and for the cost, seven times where once does (docs/design.md section 3,
+    "Newton step in closed form"). ``_STORE_SUMS = False`` restores that former program."""
+    return materialized(lambda: tuple(values)) if _STORE_SUMS else tuple(values)
 
 
 def _horner_sums(t: Array, z: Array, weights) -> Tuple[Array, ...]:
@@ -361,8 +345,7 @@ def _neg_log_derivatives_from(y: Array, scenario, p: Array, trig: str, sums: str
         s0, sk, skk = _horner_sums(t0, z, (ones, k, k * k))
         sq, skq = _horner_sums(tq, z, (ones, k))
         (sqq,) = _horner_sums(tqq, z, (ones,))
-        # computed once, not once per derivative entry (_stored); r >= 0, so the count is 1
-        s0, sk, skk, sq, skq, sqq = _stored((s0, sk, skk, sq, skq, sqq), r[0] < 0)
+        s0, sk, skk, sq, skq, sqq = _stored((s0, sk, skk, sq, skq, sqq))  # once, not per derivative entry
     else:
         sy = steer[:, None, :] * y  # [L, J, M]; element-wise products and sums, not tiny batched GEMMs
         t0, tq, tqq = jnp.sum(sy, -1), jnp.sum(sy * q, -1), jnp.sum(sy * (q * q), -1)
