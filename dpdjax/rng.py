@@ -18,6 +18,15 @@ output bits; tested in ``tests/test_rng.py``; like JAX's they are jitted functio
 compiles the float arithmetic alike whether they are called eagerly or inlined), so switching a call site changes no result. Keys
 of another implementation, the non-partitionable Threefry mode, more than 2^32 outputs and
 non-float32 outputs are handed to ``jax.random`` itself.
+
+Every other ``jax.random`` call (key splits, the actors' categorical sampling, the noise
+estimate's gamma draws, permutations) goes through JAX's Threefry primitive.
+:func:`set_threefry_lowering` makes JAX lower that primitive on CPU as it does on the other
+backends, its rounds written out (``import dpdjax`` does so unless ``DPDJAX_ROLLED_THREEFRY=1``):
+the same random bits, with the rolled loops' per-iteration work gone from every program
+compiled afterwards (``python -m benchmarks.update_variants --compare threefry``). Float
+arithmetic that reads the bits may then be compiled into other fusions and round differently
+in the last bit.
 """
 
 from __future__ import annotations
@@ -34,6 +43,8 @@ from jax import lax
 Array = jax.Array
 
 _ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
+ROLLED_ENV = "DPDJAX_ROLLED_THREEFRY"  # "1": ``import dpdjax`` keeps JAX's CPU lowering of Threefry
+_lowering = {"unrolled": False}  # what set_threefry_lowering last registered
 _PARITY = np.uint32(0x1BD11BDA)
 
 
@@ -115,3 +126,37 @@ def normal(key: Array, shape: Sequence[int] = (), dtype=jnp.float32) -> Array:
     lo = np.nextafter(np.float32(-1.0), np.float32(0.0), dtype=np.float32)
     u = uniform(key, shape, np.float32, lo, np.float32(1.0))
     return np.float32(np.sqrt(2)) * lax.erf_inv(u)
+
+
+def set_threefry_lowering(unrolled: bool = True) -> bool:
+    """Register JAX's CPU lowering of its Threefry-2x32 primitive: ``unrolled`` the 20 rounds
+    written out (JAX's lowering for GPU and TPU), otherwise JAX's CPU default, a rolled loop of
+    five iterations. Both compute the same bits (``tests/test_rng.py``); programs compiled
+    before the call keep the lowering they were compiled with. Returns False, changing nothing,
+    where this JAX does not expose the two lowerings where this module expects them (a JAX
+    other than the pinned one): the rolled loop then stays."""
+    try:
+        from jax._src.interpreters import mlir
+        from jax._src.random import threefry2x32 as _threefry
+        rule = (_threefry._threefry2x32_lowering_rule if unrolled
+                else _threefry._threefry2x32_cpu_lowering_rule)
+        mlir.register_lowering(_threefry.threefry2x32_p, rule, platform="cpu")
+    except (ImportError, AttributeError):
+        return False
+    _lowering["unrolled"] = unrolled
+    return True
+
+
+def threefry_unrolled() -> bool:
+    """Whether :func:`set_threefry_lowering` last registered the unrolled lowering."""
+    return _lowering["unrolled"]
+
+
+def apply_if_wanted(environ=None) -> bool:
+    """``import dpdjax``'s call: :func:`set_threefry_lowering` unless ``DPDJAX_ROLLED_THREEFRY=1``
+    (in ``environ``, default ``os.environ``); whether the unrolled lowering is in effect."""
+    import os
+    env = os.environ if environ is None else environ
+    if env.get(ROLLED_ENV, "") == "1":
+        return False
+    return set_threefry_lowering(True)

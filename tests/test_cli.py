@@ -160,6 +160,8 @@ SCRIPT_FLAGS = [
     ("benchmarks.breakdown", "--repeats", "-1", []),
     ("benchmarks.tracker_sums", "--updates", "0", []),
     ("benchmarks.tracker_sums", "--rounds", "0", []),
+    ("benchmarks.update_variants", "--updates", "0", ["--compare", "threefry"]),
+    ("benchmarks.update_variants", "--rounds", "0", ["--compare", "threefry"]),
     ("benchmarks.env_throughput", "--n-envs", "0", []),
     ("benchmarks.env_throughput", "--steps", "0", []),
     ("benchmarks.env_fast", "--n-envs", "0", []),

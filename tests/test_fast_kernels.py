@@ -40,6 +40,37 @@ def test_rng_inside_jit_and_vmap_and_its_fallbacks():
     np.testing.assert_array_equal(rng.normal(KEYS[0], (4,), jnp.float16), jax.random.normal(KEYS[0], (4,), jnp.float16))
 
 
+def test_unrolled_threefry_lowering_gives_jax_rolled_bits():
+    """import dpdjax lowers JAX's Threefry on CPU unrolled (dpdjax.rng.set_threefry_lowering):
+    no rolled loop left in a program of jax.random calls, and the same bits as JAX's rolled
+    CPU lowering for splits, raw bits, categorical draws and gamma draws (a rejection loop);
+    DPDJAX_ROLLED_THREEFRY=1 keeps JAX's lowering."""
+    assert rng.threefry_unrolled()
+    def draws(key):
+        k1, k2, k3 = jax.random.split(key, 3)
+        logits = jnp.linspace(-1.0, 1.0, 5 * 7).reshape(5, 7)
+        return (jax.random.split(k1, 17), jax.random.bits(k2, (64, 3)),
+                jax.random.categorical(k3, logits), jax.random.gamma(k1, 448.0, (6,)))
+    keys = jax.random.split(jax.random.PRNGKey(9), 8)
+    out, loops = {}, {}
+    try:
+        for unrolled in (False, True):
+            assert rng.set_threefry_lowering(unrolled)
+            program = jax.jit(jax.vmap(draws)).lower(keys).compile()  # a new trace: this lowering
+            loops[unrolled] = program.as_text().count(" while(")
+            out[unrolled] = program(keys)
+            hashes_only = jax.jit(jax.vmap(lambda k: draws(k)[:3])).lower(keys).compile()
+            assert (" while(" in hashes_only.as_text()) == (not unrolled)
+    finally:
+        rng.set_threefry_lowering(True)
+    for rolled, unrolled in zip(out[False][:3], out[True][:3]):
+        np.testing.assert_array_equal(unrolled, rolled)
+    np.testing.assert_allclose(out[True][3], out[False][3], rtol=2e-7)  # the same draws, to float32 rounding
+    assert 0 < loops[True] < loops[False]  # gamma's rejection loops stay, its hashes' loops go
+    assert not rng.apply_if_wanted({rng.ROLLED_ENV: "1"})
+    assert rng.threefry_unrolled()  # the opt-out changes nothing in this process
+
+
 def test_cis_accuracy_over_its_stated_range():
     rs = np.random.default_rng(0)
     x = np.concatenate([rs.uniform(-CIS_MAX_ABS, CIS_MAX_ABS, 100_000), rs.uniform(-10, 10, 100_000),
