@@ -33,12 +33,15 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 from typing import Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jax._src.interpreters import mlir as _mlir  # private: the pinned JAX's lowering registry
+from jax._src.random import threefry2x32 as _threefry
 
 Array = jax.Array
 
@@ -131,18 +134,15 @@ def normal(key: Array, shape: Sequence[int] = (), dtype=jnp.float32) -> Array:
 def set_threefry_lowering(unrolled: bool = True) -> bool:
     """Register JAX's CPU lowering of its Threefry-2x32 primitive: ``unrolled`` the 20 rounds
     written out (JAX's lowering for GPU and TPU), otherwise JAX's CPU default, a rolled loop of
-    five iterations. Both compute the same bits (``tests/test_rng.py``); programs compiled
-    before the call keep the lowering they were compiled with. Returns False, changing nothing,
-    where this JAX does not expose the two lowerings where this module expects them (a JAX
-    other than the pinned one): the rolled loop then stays."""
-    try:
-        from jax._src.interpreters import mlir
-        from jax._src.random import threefry2x32 as _threefry
-        rule = (_threefry._threefry2x32_lowering_rule if unrolled
-                else _threefry._threefry2x32_cpu_lowering_rule)
-        mlir.register_lowering(_threefry.threefry2x32_p, rule, platform="cpu")
-    except (ImportError, AttributeError):
+    five iterations. Both compute the same bits (``tests/test_fast_kernels.py``); programs
+    compiled before the call keep the lowering they were compiled with. Returns False, changing
+    nothing, where this JAX does not name the two lowerings as the pinned one does: the rolled
+    loop then stays."""
+    rule = getattr(_threefry, "_threefry2x32_lowering_rule" if unrolled else "_threefry2x32_cpu_lowering_rule", None)
+    primitive = getattr(_threefry, "threefry2x32_p", None)
+    if rule is None or primitive is None:
         return False
+    _mlir.register_lowering(primitive, rule, platform="cpu")
     _lowering["unrolled"] = unrolled
     return True
 
@@ -155,7 +155,6 @@ def threefry_unrolled() -> bool:
 def apply_if_wanted(environ=None) -> bool:
     """``import dpdjax``'s call: :func:`set_threefry_lowering` unless ``DPDJAX_ROLLED_THREEFRY=1``
     (in ``environ``, default ``os.environ``); whether the unrolled lowering is in effect."""
-    import os
     env = os.environ if environ is None else environ
     if env.get(ROLLED_ENV, "") == "1":
         return False
