@@ -11,7 +11,7 @@ Comparisons (each pair computes the same model; only how XLA:CPU runs it differs
 * ``threefry``: JAX's Threefry hash (every ``jax.random`` call: key splits, the actors'
   categorical draws, the noise estimate's gamma draws) lowered on CPU as JAX's rolled loop of
   five iterations against written out (``dpdjax.rng.set_threefry_lowering``, what
-  ``import dpdjax`` does): the same random bits.
+  ``import dpdjax`` does with ``DPDJAX_UNROLLED_THREEFRY=1``): the same random bits.
 
 Both programs of the preset's compiled chunk of ``--updates`` updates are built in this process
 (each switch is read when a program is traced and lowered) and called in ``--rounds``

@@ -18,17 +18,16 @@ PRESETS), train (rollout, losses, updates), evaluation, stats (its summary stati
 XLA's defaults stand unless asked otherwise: ``DPDJAX_NO_YNN_FUSIONS=1`` makes this import turn
 off XLA:CPU's YNNPACK fusions for the whole process (``dpdjax.xla_options``, which says where
 that is faster and where slower); ``dpdjax.crlb.error_bounds``, called directly, is compiled
-with 512-bit vectors preferred (the same module). JAX's Threefry hash (every ``jax.random``
-call) is lowered on CPU with its rounds written out, not as JAX's rolled CPU loop: the same
-random bits, cheaper (``dpdjax.rng.set_threefry_lowering``; ``DPDJAX_ROLLED_THREEFRY=1`` keeps
-JAX's lowering).
+with 512-bit vectors preferred (the same module). ``DPDJAX_UNROLLED_THREEFRY=1`` makes this
+import lower JAX's Threefry hash (every ``jax.random`` call) on CPU with its rounds written out
+instead of JAX's rolled loop: the same random bits (``dpdjax.rng.set_threefry_lowering``).
 """
 
 from dpdjax import rng as _rng
 from dpdjax import xla_options as _xla_options
 
 _xla_options.apply_if_requested()
-_rng.apply_if_wanted()
+_rng.apply_if_requested()
 
 from dpdjax.crlb import (crlb, crlb_closed_form, crlb_fim, error_bound, error_bounds, error_bounds_multi,  # noqa: E402
                          fisher_information, fisher_information_multi)

@@ -22,11 +22,13 @@ non-float32 outputs are handed to ``jax.random`` itself.
 Every other ``jax.random`` call (key splits, the actors' categorical sampling, the noise
 estimate's gamma draws, permutations) goes through JAX's Threefry primitive.
 :func:`set_threefry_lowering` makes JAX lower that primitive on CPU as it does on the other
-backends, its rounds written out (``import dpdjax`` does so unless ``DPDJAX_ROLLED_THREEFRY=1``):
+backends, its rounds written out (``import dpdjax`` does so when ``DPDJAX_UNROLLED_THREEFRY=1``):
 the same random bits, with the rolled loops' per-iteration work gone from every program
-compiled afterwards (``python -m benchmarks.update_variants --compare threefry``). Float
-arithmetic that reads the bits may then be compiled into other fusions and round differently
-in the last bit.
+compiled afterwards; ``jax.random.normal`` itself then runs about as fast as :func:`normal`.
+Float arithmetic that reads the bits may be compiled into other fusions and round differently
+in the last bit, so a training's parameters change. For ``general``'s whole update it gained
+too little to be the default (``python -m benchmarks.update_variants --compare threefry``;
+``benchmarks/README.md``).
 """
 
 from __future__ import annotations
@@ -46,7 +48,7 @@ from jax._src.random import threefry2x32 as _threefry
 Array = jax.Array
 
 _ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
-ROLLED_ENV = "DPDJAX_ROLLED_THREEFRY"  # "1": ``import dpdjax`` keeps JAX's CPU lowering of Threefry
+UNROLLED_ENV = "DPDJAX_UNROLLED_THREEFRY"  # "1": ``import dpdjax`` lowers JAX's Threefry unrolled on CPU
 _lowering = {"unrolled": False}  # what set_threefry_lowering last registered
 _PARITY = np.uint32(0x1BD11BDA)
 
@@ -152,10 +154,8 @@ def threefry_unrolled() -> bool:
     return _lowering["unrolled"]
 
 
-def apply_if_wanted(environ=None) -> bool:
-    """``import dpdjax``'s call: :func:`set_threefry_lowering` unless ``DPDJAX_ROLLED_THREEFRY=1``
-    (in ``environ``, default ``os.environ``); whether the unrolled lowering is in effect."""
+def apply_if_requested(environ=None) -> bool:
+    """``import dpdjax``'s call: :func:`set_threefry_lowering` when ``DPDJAX_UNROLLED_THREEFRY=1``
+    (in ``environ``, default ``os.environ``); whether it registered the unrolled lowering."""
     env = os.environ if environ is None else environ
-    if env.get(ROLLED_ENV, "") == "1":
-        return False
-    return set_threefry_lowering(True)
+    return env.get(UNROLLED_ENV, "") == "1" and set_threefry_lowering(True)

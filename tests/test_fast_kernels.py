@@ -41,11 +41,11 @@ def test_rng_inside_jit_and_vmap_and_its_fallbacks():
 
 
 def test_unrolled_threefry_lowering_gives_jax_rolled_bits():
-    """import dpdjax lowers JAX's Threefry on CPU unrolled (dpdjax.rng.set_threefry_lowering):
-    no rolled loop left in a program of jax.random calls, and the same bits as JAX's rolled
-    CPU lowering for splits, raw bits, categorical draws and gamma draws (a rejection loop);
-    DPDJAX_ROLLED_THREEFRY=1 keeps JAX's lowering."""
-    assert rng.threefry_unrolled()
+    """dpdjax.rng.set_threefry_lowering lowers JAX's Threefry on CPU unrolled: no rolled loop
+    left in a program of jax.random calls, and the same bits as JAX's rolled CPU lowering for
+    splits, raw bits, categorical draws and gamma draws (a rejection loop); import dpdjax
+    leaves JAX's lowering unless DPDJAX_UNROLLED_THREEFRY=1."""
+    assert not rng.threefry_unrolled()  # JAX's default stands
     def draws(key):
         k1, k2, k3 = jax.random.split(key, 3)
         logits = jnp.linspace(-1.0, 1.0, 5 * 7).reshape(5, 7)
@@ -62,13 +62,17 @@ def test_unrolled_threefry_lowering_gives_jax_rolled_bits():
             hashes_only = jax.jit(jax.vmap(lambda k: draws(k)[:3])).lower(keys).compile()
             assert (" while(" in hashes_only.as_text()) == (not unrolled)
     finally:
-        rng.set_threefry_lowering(True)
+        rng.set_threefry_lowering(False)
     for rolled, unrolled in zip(out[False][:3], out[True][:3]):
         np.testing.assert_array_equal(unrolled, rolled)
     np.testing.assert_allclose(out[True][3], out[False][3], rtol=2e-7)  # the same draws, to float32 rounding
     assert 0 < loops[True] < loops[False]  # gamma's rejection loops stay, its hashes' loops go
-    assert not rng.apply_if_wanted({rng.ROLLED_ENV: "1"})
-    assert rng.threefry_unrolled()  # the opt-out changes nothing in this process
+    assert not rng.apply_if_requested({})
+    assert not rng.threefry_unrolled()
+    try:
+        assert rng.apply_if_requested({rng.UNROLLED_ENV: "1"}) and rng.threefry_unrolled()
+    finally:
+        rng.set_threefry_lowering(False)
 
 
 def test_cis_accuracy_over_its_stated_range():
