@@ -14,10 +14,11 @@ episode-step against ~0.6 us for the same rounds written out here, which XLA fus
 
 :func:`bits`, :func:`uniform` and :func:`normal` compute exactly what ``jax.random.bits``,
 ``jax.random.uniform`` and ``jax.random.normal`` compute (same key, same shape, same float32
-output bits; tested in ``tests/test_rng.py``; like JAX's they are jitted functions, so XLA
-compiles the float arithmetic alike whether they are called eagerly or inlined), so switching a call site changes no result. Keys
-of another implementation, the non-partitionable Threefry mode, more than 2^32 outputs and
-non-float32 outputs are handed to ``jax.random`` itself.
+output bits; tested in ``tests/test_fast_kernels.py``; like JAX's they are jitted functions,
+so XLA compiles the float arithmetic alike whether they are called eagerly or inlined), so
+switching a call site changes no result. Keys of another implementation, the non-partitionable
+Threefry mode, more than 2^32 outputs and non-float32 outputs are handed to ``jax.random``
+itself.
 
 Every other ``jax.random`` call (key splits, the actors' categorical sampling, the noise
 estimate's gamma draws, permutations) goes through JAX's Threefry primitive.
@@ -48,9 +49,9 @@ from jax._src.random import threefry2x32 as _threefry
 Array = jax.Array
 
 _ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
+_PARITY = np.uint32(0x1BD11BDA)
 UNROLLED_ENV = "DPDJAX_UNROLLED_THREEFRY"  # "1": ``import dpdjax`` lowers JAX's Threefry unrolled on CPU
 _lowering = {"unrolled": False}  # what set_threefry_lowering last registered
-_PARITY = np.uint32(0x1BD11BDA)
 
 
 def _key_words(key: Array):
