@@ -354,7 +354,7 @@ PRESETS["general_final"] = Preset(
 # went at a pace that projects to ~37 min, and `--preset general` (the same program, the same
 # parameters bit for bit) took 39 min 18 s at 15:58 UTC: inside general's 30-minute budget on
 # the VM's faster hours only. Six seeds trained since (the tracker's sums stored: the same model
-# to float32 rounding) score 1.110-1.149, 1.120 +- 0.007; all eleven 1.110 +- 0.005 (README).
+# to float32 rounding) score 1.097-1.149, 1.120 +- 0.007; all eleven 1.110 +- 0.005 (README).
 PRESETS["general_long_final"] = Preset(
     "general_long_final", dataclasses.replace(PRESETS["general_long"].config, shaping="terminal_bonus"),
     PRESETS["general_fast"].hparams,
