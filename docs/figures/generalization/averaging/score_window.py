@@ -73,9 +73,10 @@ def candidates(run: Path, treedef):
 def render(r: dict) -> str:
     """averages.md from averages.json."""
     seeds = ", ".join(map(str, r["seeds"]))
+    program = "the tracker's sums recomputed (the former program)" if r.get("former") else "the stored tracker sums"
     lines = [f"Parameter averages of one training per seed (`general`, seeds {seeds} vmapped in one program, "
-             "the stored tracker sums), greedy on 256 held-out maps; ratio to the per-map oracle, per seed and "
-             "the mean ± standard error over seeds (n = 3).", "",
+             f"{program}), greedy on 256 held-out maps; ratio to the per-map oracle, per seed and "
+             f"the mean ± standard error over seeds (n = {len(r['seeds'])}).", "",
              "| policy | chain 9001 (validation) per seed | mean ± s.e. | chain 777 (the experiment's) per seed | mean ± s.e. |",
              "| --- | --- | --- | --- | --- |"]
     for name, row in r["rows"].items():
@@ -151,7 +152,7 @@ def main():
         print(k, selection[k], flush=True)
     print("last", selection["last_777"], "best on 777 itself", selection["best_on_777"], flush=True)
     a.out.mkdir(parents=True, exist_ok=True)
-    result = dict(run=str(a.run), seeds=seeds, check=dict(policy=str(CHECK[0]), seed=CHECK[1], committed=CHECK[2],
+    result = dict(run=str(a.run), seeds=seeds, former=json.loads((a.run / "progress.json").read_text()).get("former", False), check=dict(policy=str(CHECK[0]), seed=CHECK[1], committed=CHECK[2],
                                                            rescored=check),
                   rho_097_recomputed_max_abs_diff=rec_err, rows=rows, selection=selection)
     (a.out / "averages.json").write_text(json.dumps(result, indent=1))
