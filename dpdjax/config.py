@@ -354,7 +354,8 @@ PRESETS["general_final"] = Preset(
 # went at a pace that projects to ~37 min, and `--preset general` (the same program, the same
 # parameters bit for bit) took 39 min 18 s at 15:58 UTC: inside general's 30-minute budget on
 # the VM's faster hours only. Six seeds trained since (the tracker's sums stored: the same model
-# to float32 rounding) score 1.097-1.149, 1.120 +- 0.007; all eleven 1.110 +- 0.005 (README).
+# to float32 rounding) score 1.097-1.149, 1.120 +- 0.007; two more of the former program 1.102,
+# 1.084 (its seven 1.096 +- 0.002, Welch p = 0.018 against the six; README).
 PRESETS["general_long_final"] = Preset(
     "general_long_final", dataclasses.replace(PRESETS["general_long"].config, shaping="terminal_bonus"),
     PRESETS["general_fast"].hparams,
