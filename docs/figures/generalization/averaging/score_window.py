@@ -46,25 +46,34 @@ LAST = (100, 200, 400, 800)
 SNAP = 25
 
 
+def valid(name: str, window: int) -> bool:
+    """Whether candidate ``name`` is what it says with ``window`` saved updates: a mean of the
+    last k needs k of them, an average with rate rho may keep at most 5% of its start."""
+    if name.startswith("mean of last "):
+        return int(name.rsplit(" ", 1)[1]) <= window
+    if name.startswith("rho "):
+        return float(name[4:]) ** window <= 0.05
+    return True
+
+
 def candidates(run: Path, treedef):
     z = np.load(run / "window.npz")
     n = len([k for k in z.files if k.startswith("p_")])
     window = [z[f"w{i}"] for i in range(n)]  # [seeds, W, ...]
     start, end, final = ([z[f"{p}{i}"] for i in range(n)] for p in ("a0_", "aend_", "p_"))
+    W = window[0].shape[1]
     out = {"preset (rho 0.97, trained)": end, "last update": final}
-    for rho in RATES:
+    snaps = []
+    for rho in (r for r in RATES if r == RATES[0] or valid(f"rho {r}", W)):  # the first: the recheck, snapshots
         avg = [x.astype(np.float64) for x in start]
-        for t in range(window[0].shape[1]):
+        for t in range(W):
             avg = [rho * a + (1 - rho) * w[:, t] for a, w in zip(avg, window)]
+            if rho == RATES[0] and (t + 1) % SNAP == 0:  # the preset's average, every SNAP updates
+                snaps.append([a.astype(np.float32) for a in avg])
         out[f"rho {rho}"] = [a.astype(np.float32) for a in avg]
-    for k in LAST:
+    for k in (k for k in LAST if valid(f"mean of last {k}", W)):
         out[f"mean of last {k}"] = [w[:, -k:].mean(1) for w in window]
     seeds = json.loads((run / "progress.json").read_text())["seeds"]
-    avg, snaps = [x.astype(np.float64) for x in start], []
-    for t in range(window[0].shape[1]):
-        avg = [RATES[0] * a + (1 - RATES[0]) * w[:, t] for a, w in zip(avg, window)]
-        if (t + 1) % SNAP == 0:
-            snaps.append([a.astype(np.float32) for a in avg])
     unflat = lambda leaves, s: jax.tree_util.tree_unflatten(treedef, [x[s] for x in leaves])
     return (seeds, {name: [unflat(v, s) for s in range(len(seeds))] for name, v in out.items()}, (end, out["rho 0.97"]),
             [[unflat(v, s) for s in range(len(seeds))] for v in snaps])
@@ -79,7 +88,10 @@ def render(r: dict) -> str:
              f"the mean ± standard error over seeds (n = {len(r['seeds'])}).", "",
              "| policy | chain 9001 (validation) per seed | mean ± s.e. | chain 777 (the experiment's) per seed | mean ± s.e. |",
              "| --- | --- | --- | --- | --- |"]
+    W = r.get("window", len(r["selection"]["snapshot_updates"]) * SNAP)
     for name, row in r["rows"].items():
+        if not valid(name, W):  # scored by an earlier version of this script
+            continue
         cells = []
         for c in ("9001", "777"):
             v = row[c]
