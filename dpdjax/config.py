@@ -121,6 +121,13 @@ class TrainConfig:
         true emitter: :mod:`dpdjax.privileged`), an asymmetric actor-critic. Training only:
         the actor, the encoder and every evaluation see the observations alone, and the
         critic is not deployed (False: the critic sees what the actors see, the default).
+      pipeline: each update learns from the rollout that the update before it collected, while
+        its own rollout, with the parameters it starts from, waits for the next update (a
+        policy lag of one update; the first update learns from a rollout collected at
+        initialisation). The rollout and the learning of an update then depend on nothing of
+        each other, so they run at the same time on two devices (:mod:`dpdjax.stages`; on one
+        device one after the other: the same algorithm). False: each update learns from its
+        own rollout (the default).
     """
 
     env: EnvConfig = EnvConfig()
@@ -149,6 +156,7 @@ class TrainConfig:
     lr_decay_start: float = 1.0
     ent_decay_start: float = 1.0
     critic_truth: bool = False
+    pipeline: bool = False
 
     def __post_init__(self):
         def bad(field, msg):
@@ -160,7 +168,7 @@ class TrainConfig:
                 bad(name, f"must be an integer >= 1, got {v!r}")
         if not (isinstance(self.eval_seed, int) and 0 <= self.eval_seed < 2 ** 32):
             bad("eval_seed", f"must be an integer in [0, 2^32), got {self.eval_seed!r}")
-        for name in ("comm", "random_worlds", "random_emitter", "vice_ids", "dueling", "critic_truth"):
+        for name in ("comm", "random_worlds", "random_emitter", "vice_ids", "dueling", "critic_truth", "pipeline"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, f"must be True or False, got {getattr(self, name)!r}")
         if self.n_envs % self.n_minibatches:
@@ -382,6 +390,15 @@ PRESETS["general_lean"] = Preset(
     "general_lean", dataclasses.replace(PRESETS["general_long_final"].config, n_envs=96),
     PRESETS["general_fast"].hparams,
     description="general_long_final on 96 episodes per update (four minibatches of 24)")
+# general's recipe pipelined (TrainConfig.pipeline): each update learns from the rollout of the
+# update before it, while its own rollout runs beside the learning on a second device
+# (dpdjax.stages; XLA host devices on a CPU). An update then takes ~0.7x the wall on 2 cores
+# (397 against 574 ms, best of 4 interleaved rounds, 2026-12-25; docs/design.md section 7,
+# "Pipelined updates"), so 3,200 updates fit general's budget with a margin for the VM's slower
+# hours; general's curves were still falling at its last update, 2,400.
+PRESETS["general_pipelined"] = Preset(
+    "general_pipelined", dataclasses.replace(_general_config(3), pipeline=True, n_updates=3200), _GENERAL_HPARAMS,
+    description="general pipelined over two devices (each update learns from the previous rollout), 3,200 updates")
 # The same learner with a critic that reads the truth while training (an asymmetric
 # actor-critic, dpdjax.privileged): the policy still sees the observations alone.
 PRESETS["general_truth"] = Preset(

@@ -19,6 +19,8 @@ the paper are in docs/design.md (sections 7 and 8).
 if __name__ == "__main__":  # python -m dpdjax.train: run the CLI on the package's module, not this copy
     import sys
 
+    from dpdjax.stages import request_for_argv
+    request_for_argv(sys.argv[1:])  # a pipelined preset's two host devices, before JAX starts
     from dpdjax.cli import train_main
     sys.exit(train_main())
 
@@ -79,13 +81,16 @@ class RunnerState:
     """Everything a chunk of training carries (and a checkpoint stores).
 
     ``average``: the moving average of ``params`` (``TrainConfig.param_average`` > 0), else
-    None. :attr:`policy` is what evaluations deploy."""
+    None. :attr:`policy` is what evaluations deploy. ``pending``: with ``TrainConfig.pipeline``,
+    the rollout the next update learns from (collected with ``params`` as they were before the
+    last update; at initialisation with the initial parameters), else None."""
 
     params: Any
     opt_state: Any
     key: Array
     update: Array  # [] int32, updates done
     average: Any = None
+    pending: Any = None  # Trajectory | None
 
     @property
     def policy(self):
@@ -425,12 +430,29 @@ def gradient_step(parts: Components, params, opt_state, traj: Trajectory, target
 def update_step(parts: Components, runner: RunnerState, hp: HParams) -> Tuple[RunnerState, Dict[str, Array]]:
     """One update: rollout, targets, then n_epochs x n_minibatches :func:`gradient_step` s.
 
+    With ``TrainConfig.pipeline`` the update learns from ``runner.pending`` (the previous
+    update's rollout) and keeps its own rollout as the next ``pending``; the two halves
+    (:func:`rollout`, :func:`learn`) then share no data, and :mod:`dpdjax.stages` runs them
+    at the same time on two devices.
+
     Returns (runner', metrics): scalars per update (losses, training-rollout return and bounds,
     message size).
     """
     cfg = parts.config
     key, k_roll, k_perm = jax.random.split(runner.key, 3)
     traj = rollout(parts, runner.params, k_roll, n_envs=cfg.n_envs, mode=SAMPLE)
+    pending = None
+    if cfg.pipeline:  # learn from the previous update's rollout; this one's waits for the next update
+        traj, pending = runner.pending, traj
+    params, opt_state, metrics = learn(parts, runner, traj, hp, k_perm)
+    return advance(parts, runner, key, params, opt_state, pending), metrics
+
+
+def learn(parts: Components, runner: RunnerState, traj: Trajectory, hp: HParams, k_perm: Array):
+    """The learning half of an update: targets from ``traj`` under ``runner.params``, then
+    n_epochs x n_minibatches :func:`gradient_step` s (minibatches drawn with ``k_perm``).
+    Returns (params', opt_state', metrics)."""
+    cfg = parts.config
     targets = compute_targets(parts, runner.params, traj, hp)
     mb = cfg.n_envs // cfg.n_minibatches
     lr_scale = lr_factor(cfg, runner.update)
@@ -458,11 +480,17 @@ def update_step(parts: Components, runner: RunnerState, hp: HParams) -> Tuple[Ru
                    final_bound=jnp.mean(traj.bounds[-1]), mean_bound=jnp.mean(traj.bounds),
                    final_in_low_snr=jnp.mean(traj.in_low_snr[-1]), message_bits=bits,
                    message_active_dims=active)
+    return params, opt_state, metrics
+
+
+def advance(parts: Components, runner: RunnerState, key: Array, params, opt_state, pending=None) -> RunnerState:
+    """The runner after an update: the new parameters and optimiser state, the key chain's
+    next ``key``, one more update done, the moving average moved, ``pending`` kept."""
     average = None
     if runner.average is not None:  # Polyak averaging (TrainConfig.param_average)
-        average = optax.incremental_update(params, runner.average, 1.0 - cfg.param_average)
-    new = RunnerState(params=params, opt_state=opt_state, key=key, update=runner.update + 1, average=average)
-    return new, metrics
+        average = optax.incremental_update(params, runner.average, 1.0 - parts.config.param_average)
+    return RunnerState(params=params, opt_state=opt_state, key=key, update=runner.update + 1, average=average,
+                       pending=pending)
 
 
 def init_runner(parts: Components, key: Array, hp: HParams) -> RunnerState:
@@ -474,9 +502,13 @@ def init_runner(parts: Components, key: Array, hp: HParams) -> RunnerState:
     def init(key):
         k_params, k_run = jax.random.split(key)
         params = init_params(parts, k_params)
+        pending = None
+        if parts.config.pipeline:  # the first update's rollout, with the initial parameters
+            k_run, k_first = jax.random.split(k_run)
+            pending = rollout(parts, params, k_first, n_envs=parts.config.n_envs, mode=SAMPLE)
         return RunnerState(params=params, opt_state=make_optimizer(hp).init(params), key=k_run,
                            update=jnp.zeros((), jnp.int32),
-                           average=params if parts.config.param_average > 0 else None)
+                           average=params if parts.config.param_average > 0 else None, pending=pending)
 
     return jax.jit(init)(key)
 
@@ -485,17 +517,20 @@ REPORTED = ("final_bound", "episode_return")  # the metrics an update reports to
 
 
 def run_updates(parts: Components, runner: RunnerState, hp: HParams, n_updates: int,
-                report: Callable[..., None] | None = None):
+                report: Callable[..., None] | None = None, step: Callable | None = None):
     """``n_updates`` updates as one ``lax.scan``: (runner', metrics with a leading [n_updates] axis).
-    The one loop that :func:`make_train` and :func:`make_chunk` share.
+    The one loop that :func:`make_train`, :func:`make_chunk` and :func:`dpdjax.stages.make_chunk` share.
 
     ``report``: called on the host as each update ends, ``report(update, final_bound,
     episode_return)`` (NumPy scalars; ``update`` counts updates done), through
     ``jax.debug.callback``, so a progress display moves every update without leaving the
-    compiled loop. It changes no result.
+    compiled loop. It changes no result. ``step``: ``step(runner, hp) -> (runner', metrics)``,
+    one update (default :func:`update_step` on ``parts``).
     """
+    step = step if step is not None else (lambda r, hp: update_step(parts, r, hp))
+
     def body(r, _):
-        r, metrics = update_step(parts, r, hp)
+        r, metrics = step(r, hp)
         if report is not None:
             jax.debug.callback(report, r.update, *(metrics[k] for k in REPORTED))
         return r, metrics

@@ -26,6 +26,8 @@ from dpdjax.runio import (CHECKPOINTS, CONFIG_FILE, METRICS_FILE, SUMMARY_FILE, 
                           run_config, save_checkpoint, write_metrics)
 from dpdjax.sharding import episode_mesh, replicate, to_host
 from dpdjax.signals import Guard
+from dpdjax.stages import make_chunk as make_staged_chunk
+from dpdjax.stages import place, stage_mesh
 from dpdjax.train import init_runner, make_chunk, make_components
 
 
@@ -103,12 +105,18 @@ def train_run(out: str, config: TrainConfig, hparams: HParams, *, preset: str, s
       preset: the preset's name, recorded (and shown on the progress bar).
       resume: continue from the newest readable checkpoint.
       progress: show a progress bar (tqdm), moved by every update (:class:`Progress`).
-      n_devices: split episodes over this many devices (default: all visible).
+      n_devices: split episodes over this many devices (default: all visible). A config with
+        ``pipeline`` splits no episodes (``n_devices`` must be left out or 1): its updates run
+        their two halves on the first two devices when two are visible (:mod:`dpdjax.stages`),
+        else one after the other on one.
       guard: a :class:`~dpdjax.signals.Guard` of the caller's :func:`~dpdjax.signals.interruptible`
         block: checkpoint writes are then never cut, and a signal raises :class:`Stopped`
         naming the last checkpoint.
     """
-    n_dev = jax.device_count() if n_devices is None else n_devices
+    if config.pipeline and n_devices not in (None, 1):
+        raise UsageError(f"--devices: a pipelined config (pipeline=True) splits no episodes over devices; "
+                         f"leave --devices out, got {n_devices}")
+    n_dev = (1 if config.pipeline else jax.device_count()) if n_devices is None else n_devices
     if not 1 <= n_dev <= jax.device_count():
         raise UsageError(f"--devices: must be in [1, {jax.device_count()}], got {n_dev}")
     cfg_json = run_config(config, hparams, preset=preset, seed=seed)
@@ -116,6 +124,7 @@ def train_run(out: str, config: TrainConfig, hparams: HParams, *, preset: str, s
     atomic_write_json(os.path.join(out, CONFIG_FILE), cfg_json)
 
     mesh = episode_mesh(n_dev) if n_dev > 1 else None
+    stages = stage_mesh() if config.pipeline and jax.device_count() >= 2 else None
     primary = jax.process_index() == 0
     parts = make_components(config, mesh)
     runner = replicate(init_runner(parts, jax.random.PRNGKey(seed), hparams), mesh)
@@ -124,11 +133,13 @@ def train_run(out: str, config: TrainConfig, hparams: HParams, *, preset: str, s
     if resume:
         step, runner = restore_latest(manager, runner)
         rows = read_metrics(os.path.join(out, METRICS_FILE), step)
+    if stages is not None:
+        runner = place(runner, stages)
 
     try:
         return _train_and_evaluate(out, config, hparams, preset=preset, seed=seed, runner=runner, rows=rows,
                                    manager=manager, mesh=mesh, n_dev=n_dev, primary=primary, progress=progress,
-                                   guard=guard, cfg_json=cfg_json)
+                                   guard=guard, cfg_json=cfg_json, stages=stages)
     except Interrupted as e:
         manager.reload()
         latest = manager.latest_step()
@@ -137,14 +148,16 @@ def train_run(out: str, config: TrainConfig, hparams: HParams, *, preset: str, s
 
 
 def _train_and_evaluate(out, config, hparams, *, preset, seed, runner, rows, manager, mesh, n_dev, primary, progress,
-                        guard, cfg_json) -> dict:
+                        guard, cfg_json, stages=None) -> dict:
     metrics_path = os.path.join(out, METRICS_FILE)
     start_update = int(runner.update)
     bar = Progress(config, start_update, f"{preset}{'' if config.comm else ' (naive)'}") if progress else None
     report = bar.on_update if bar is not None else None
-    chunk = make_chunk(config, config.chunk_updates, mesh, report)
+    chunk_of = ((lambda n: make_staged_chunk(config, n, stages, report)) if stages is not None else
+                (lambda n: make_chunk(config, n, mesh, report)))
+    chunk = chunk_of(config.chunk_updates)
     last = config.n_updates % config.chunk_updates
-    last_chunk = make_chunk(config, last, mesh, report) if last else chunk
+    last_chunk = chunk_of(last) if last else chunk
     critical = guard.critical if guard is not None else contextlib.nullcontext
     t_start = time.perf_counter()
     wall_prev = sum(r["wall_s"] for r in rows)
@@ -177,7 +190,8 @@ def _train_and_evaluate(out, config, hparams, *, preset, seed, runner, rows, man
 
     # EVALUATION on fixed starts: trained (greedy), random policy, initial geometry.
     t0 = time.perf_counter()
-    greedy, rand = to_host(evaluate(config, runner.policy, mesh=mesh))
+    policy = runner.policy if stages is None else jax.device_put(runner.policy, jax.devices()[0])  # one device
+    greedy, rand = to_host(evaluate(config, policy, mesh=mesh))
     summary = dict(
         summarize(greedy, rand),
         params_digest=params_digest(to_host(runner.params)),
@@ -187,6 +201,7 @@ def _train_and_evaluate(out, config, hparams, *, preset, seed, runner, rows, man
         updates=int(runner.update),
         device=str(jax.devices()[0]),
         n_devices=n_dev,
+        pipeline_devices=0 if not config.pipeline else 1 if stages is None else 2,
         config=cfg_json,
     )
     if not primary:  # multi-host: process 0 writes the files

@@ -1,0 +1,111 @@
+"""Pipelined updates (TrainConfig.pipeline, dpdjax.stages): each update learns from the previous
+update's rollout; on two devices the halves run side by side and give the one-device results.
+
+The two-device case runs in a subprocess with two XLA host devices (set before JAX starts)."""
+
+import dataclasses
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+from dpdjax.config import PRESETS, HParams, TrainConfig
+from dpdjax.env import EnvConfig
+from dpdjax.errors import UsageError
+from dpdjax.stages import request_for_argv, stage_mesh
+from dpdjax.train import init_runner, make_chunk, make_components, rollout
+from dpdjax.training_run import train_run
+
+TINY = TrainConfig(env=EnvConfig(t_max=4), n_envs=16, n_updates=4, n_epochs=1, n_minibatches=2, hidden=8,
+                   message_dim=2, chunk_updates=2, eval_episodes=16, pipeline=True, param_average=0.9)
+
+SCRIPT = textwrap.dedent("""
+    import json
+    import jax
+    jax.config.update("jax_num_cpu_devices", 2)
+    import numpy as np
+    from dpdjax.config import HParams
+    from dpdjax.stages import make_chunk, place, stage_mesh
+    from dpdjax.train import init_runner, make_components
+    from test_stages import TINY
+
+    assert jax.device_count() == 2, jax.device_count()
+    mesh = stage_mesh()
+    runner = place(init_runner(make_components(TINY), jax.random.PRNGKey(3), HParams()), mesh)
+    runner, metrics = make_chunk(TINY, 3, mesh)(runner, HParams())
+    print(json.dumps(dict(metrics={k: np.asarray(v).tolist() for k, v in metrics.items()},
+                          params=[np.asarray(x).ravel().tolist() for x in jax.tree.leaves(runner.params)],
+                          pending=np.asarray(runner.pending.bounds).ravel().tolist(),
+                          devices=len(jax.tree.leaves(runner.params)[0].sharding.device_set))))
+""")
+
+
+def test_each_update_learns_from_the_rollout_before_it():
+    """Update 0 learns from the rollout collected at initialisation; update u keeps the rollout
+    of the parameters it started from for update u + 1. Without ``pipeline`` no rollout is kept."""
+    parts = make_components(TINY)
+    r0 = init_runner(parts, jax.random.PRNGKey(3), HParams())
+    r1, m1 = make_chunk(TINY, 1)(r0, HParams())
+    np.testing.assert_allclose(m1["final_bound"][0], np.mean(np.asarray(r0.pending.bounds[-1])), rtol=1e-6)
+    _, k_roll, _ = jax.random.split(r0.key, 3)
+    own = jax.jit(lambda p, k: rollout(parts, p, k, n_envs=TINY.n_envs))(r0.params, k_roll)
+    np.testing.assert_allclose(np.asarray(r1.pending.bounds), np.asarray(own.bounds), rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(r1.pending.actions), np.asarray(own.actions))
+    r2, m2 = make_chunk(TINY, 1)(r1, HParams())
+    np.testing.assert_allclose(m2["final_bound"][0], np.mean(np.asarray(own.bounds[-1])), rtol=1e-6)
+    plain = dataclasses.replace(TINY, pipeline=False)
+    assert init_runner(make_components(plain), jax.random.PRNGKey(3), HParams()).pending is None
+
+
+def test_two_devices_give_the_one_device_results():
+    """Three updates with the halves on two host devices (a subprocess) against this process's
+    one device, the same config and seed: metrics and parameters equal to float32 rounding."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               PYTHONPATH=os.pathsep.join([os.path.dirname(os.path.abspath(__file__)), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.Popen([sys.executable, "-c", SCRIPT], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    runner, metrics = make_chunk(TINY, 3)(init_runner(make_components(TINY), jax.random.PRNGKey(3), HParams()),
+                                          HParams())
+    stdout, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 0, stderr[-3000:]
+    staged = json.loads(stdout.strip().splitlines()[-1])
+    assert staged["devices"] == 2  # the runner is on both stages
+    for k, v in metrics.items():
+        np.testing.assert_allclose(staged["metrics"][k], np.asarray(v), rtol=1e-4, atol=1e-5, err_msg=k)
+    for got, want in zip(staged["params"], jax.tree.leaves(runner.params)):
+        np.testing.assert_allclose(got, np.asarray(want).ravel(), rtol=1e-3, atol=1e-4)
+    np.testing.assert_allclose(staged["pending"], np.asarray(runner.pending.bounds).ravel(), rtol=1e-4)
+
+
+def test_a_resumed_pipelined_run_matches_the_uninterrupted_one(tmp_path):
+    """The kept rollout is part of the checkpoint: resuming from update 2 of 4 ends with the
+    uninterrupted run's parameters, bit for bit (one device, the same program)."""
+    full, cut = str(tmp_path / "full"), str(tmp_path / "cut")
+    a = train_run(full, TINY, HParams(), preset="test", seed=5, progress=False)
+    assert a["pipeline_devices"] == 1  # this process has one device: the halves one after the other
+    shutil.copytree(full, cut)
+    shutil.rmtree(os.path.join(cut, "checkpoints", "4"))
+    os.remove(os.path.join(cut, "summary.json"))
+    b = train_run(cut, TINY, HParams(), preset="test", seed=5, progress=False, resume=True)
+    assert b["params_digest"] == a["params_digest"] and b["final_bound_m"] == a["final_bound_m"]
+
+
+def test_a_pipelined_config_splits_no_episodes(tmp_path):
+    with pytest.raises(UsageError, match="--devices"):
+        train_run(str(tmp_path / "run"), TINY, HParams(), preset="test", seed=0, progress=False, n_devices=2)
+
+
+def test_stages_need_two_devices_and_the_command_line_asks_for_them():
+    with pytest.raises(ValueError, match="pipeline"):
+        stage_mesh(jax.devices()[:1])
+    assert PRESETS["general_pipelined"].config.pipeline and not PRESETS["general"].config.pipeline
+    assert not request_for_argv(["--preset", "general", "--out", "x"])  # not pipelined: nothing asked
+    assert not request_for_argv(["--out", "x"])
+    # Here the backends are up with one device: asking changes nothing and says so.
+    assert request_for_argv(["--preset=general_pipelined"]) is (len(jax.devices("cpu")) >= 2)
