@@ -395,7 +395,9 @@ PRESETS["general_lean"] = Preset(
 # (dpdjax.stages; XLA host devices on a CPU). An update then takes ~0.7x the wall on 2 cores
 # (397 against 574 ms, best of 4 interleaved rounds, 2026-12-25; docs/design.md section 7,
 # "Pipelined updates"), so 3,200 updates fit general's budget with a margin for the VM's slower
-# hours; general's curves were still falling at its last update, 2,400.
+# hours; general's curves were still falling at its last update, 2,400. Seed 0 alone, end to
+# end: 28 min 52 s; seeds 0-2 on the 256 held-out maps: 1.101, 1.096, 1.088, 1.095 +- 0.004
+# (README, "Maps never seen"; docs/figures/generalization/pipelined/).
 PRESETS["general_pipelined"] = Preset(
     "general_pipelined", dataclasses.replace(_general_config(3), pipeline=True, n_updates=3200), _GENERAL_HPARAMS,
     description="general pipelined over two devices (each update learns from the previous rollout), 3,200 updates")

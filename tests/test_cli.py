@@ -181,6 +181,8 @@ SCRIPT_FLAGS = [
     ("benchmarks.final_bound_anatomy", "--updates", "5", ["--out", "unused.json"]),
     ("benchmarks.sharding_speedup", "--devices", "0", []),
     ("benchmarks.sharding_speedup", "--updates", "0", []),
+    ("benchmarks.pipeline_speedup", "--updates", "0", []),
+    ("benchmarks.pipeline_speedup", "--rounds", "0", []),
     ("benchmarks.train_throughput", "--updates", "0", []),
     ("benchmarks.train_throughput", "--rounds", "0", ["--against", "test"]),
     ("benchmarks.scaling", "--envs", "0", []),

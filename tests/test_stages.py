@@ -102,6 +102,7 @@ def test_a_pipelined_config_splits_no_episodes(tmp_path):
 
 
 def test_stages_need_two_devices_and_the_command_line_asks_for_them():
+    jax.devices()  # the backends are up: nothing below can change this process's devices
     with pytest.raises(ValueError, match="pipeline"):
         stage_mesh(jax.devices()[:1])
     assert PRESETS["general_pipelined"].config.pipeline and not PRESETS["general"].config.pipeline

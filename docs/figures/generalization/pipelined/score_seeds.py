@@ -54,7 +54,14 @@ def main():
     p.add_argument("--cli", type=Path, nargs="*", default=[])
     p.add_argument("--seeds-run", type=Path, nargs="*", default=[])
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--from-json", action="store_true", help="recompute the statistics of OUT/pipelined.json, nothing scored")
     a = p.parse_args()
+    if a.from_json:
+        result = summarize(json.loads((a.out / "pipelined.json").read_text()))
+        (a.out / "pipelined.json").write_text(json.dumps(result, indent=1))
+        (a.out / "pipelined.md").write_text(render(result))
+        print(render(result))
+        return
     cfg = dataclasses.replace(PRESETS[PRESET].config, eval_episodes=256)
     hp = PRESETS[PRESET].hparams
     parts = make_components(cfg)
@@ -96,19 +103,31 @@ def main():
                           **{f"se_maps_{c}": stats.standard_error(r[c]) for c in chains},
                           **{f"per_map_{c}": r[c].tolist() for c in chains})
         print(name, {c: round(float(r[c].mean()), 4) for c in chains}, flush=True)
-    ours = np.array([v["ratio_777"] for v in rows.values()])
-    general = np.array(sum(GENERAL_777.values(), []))
-    former = np.array(GENERAL_777["former program, seeds 0-4"] + GENERAL_777["former program, seeds 8-9"])
-    result = dict(preset=PRESET, n_maps=256, check=dict(committed=CHECK[2], rescored=check), rows=rows,
-                  over_seeds={str(c): stats.mean_se([v[f"ratio_{c}"] for v in rows.values()]) for c in chains},
-                  general_777=GENERAL_777, general_777_all=stats.mean_se(general),
-                  minus_general_777=stats.welch(ours, general) if len(ours) >= 2 else None,
-                  minus_general_former_777=stats.welch(ours, former) if len(ours) >= 2 else None,
-                  device=str(jax.devices()[0]), cores=os.cpu_count())
+    result = summarize(dict(preset=PRESET, n_maps=256, check=dict(committed=CHECK[2], rescored=check), rows=rows,
+                            device=str(jax.devices()[0]), cores=os.cpu_count()))
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "pipelined.json").write_text(json.dumps(result, indent=1))
     (a.out / "pipelined.md").write_text(render(result))
     print(render(result))
+
+
+def summarize(result: dict) -> dict:
+    """``result`` with the statistics over its rows: mean ± s.e. over seeds per chain; Welch's
+    test against general's seeds (chain 777); and the seeds' mean ratio per map against every
+    method of the experiment's table (ORACLES[777]'s methods, the same maps), paired by map."""
+    rows = result["rows"]
+    ours = np.array([v["ratio_777"] for v in rows.values()])
+    general = np.array(sum(GENERAL_777.values(), []))
+    former = np.array(GENERAL_777["former program, seeds 0-4"] + GENERAL_777["former program, seeds 8-9"])
+    per_map = np.mean([v["per_map_777"] for v in rows.values()], 0)
+    methods = json.loads(ORACLES[777].read_text())["methods"]
+    against = {name: dict(ratio_mean=m["ratio_mean"], **stats.paired(per_map, np.asarray(m["ratios"], np.float64)))
+               for name, m in methods.items() if name != "gradient (true world, oracle)"}
+    return dict(result, over_seeds={c: stats.mean_se([v[f"ratio_{c}"] for v in rows.values()]) for c in ("777", "9001")},
+                general_777=GENERAL_777, general_777_all=stats.mean_se(general),
+                minus_general_777=stats.welch(ours, general) if len(ours) >= 2 else None,
+                minus_general_former_777=stats.welch(ours, former) if len(ours) >= 2 else None,
+                seeds_mean_per_map_minus_methods_777=against)
 
 
 def render(r: dict) -> str:
@@ -129,6 +148,13 @@ def render(r: dict) -> str:
         if w:
             lines.append(f"`{r['preset']}` minus `general` ({label}), chain 777: {w['difference']:+.3f} ± {w['standard_error']:.3f}, "
                          f"Welch p = {w['p']:.2g} ({w['n_a']} + {w['n_b']} seeds).")
+    lines += ["", f"The seeds' mean ratio per map ({np.mean([v['ratio_777'] for v in r['rows'].values()]):.3f}) minus each "
+              "method of the experiment's table (generalization.json, whose agents rows are general_400's), paired by map (chain 777, 256 maps):", "",
+              "| method | its ratio | difference ± s.e. (p) | below by > 2 s.e. |", "| --- | --- | --- | --- |"]
+    for name, d in r["seeds_mean_per_map_minus_methods_777"].items():
+        lines.append(f"| {name} | {d['ratio_mean']:.3f} | {d['difference']:+.3f} ± {d['standard_error']:.3f} "
+                     f"(p = {d['p']:.2g}) | {'yes' if -d['difference'] > 2 * d['standard_error'] else 'no'} |")
+    lines.append("")
     lines.append(f"Pipeline check: the committed policy rescored {r['check']['rescored']} against {r['check']['committed']}.")
     return "\n".join(lines) + "\n"
 
