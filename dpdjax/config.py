@@ -392,9 +392,9 @@ PRESETS["general_lean"] = Preset(
     description="general_long_final on 96 episodes per update (four minibatches of 24)")
 # general's recipe pipelined (TrainConfig.pipeline): each update learns from the rollout of the
 # update before it, while its own rollout runs beside the learning on a second device
-# (dpdjax.stages; XLA host devices on a CPU). An update then takes ~0.7x the wall on 2 cores
-# (397 against 574 ms, best of 4 interleaved rounds, 2026-12-25; docs/design.md section 7,
-# "Pipelined updates"), so 3,200 updates fit general's budget with a margin for the VM's slower
+# (dpdjax.stages; XLA host devices on a CPU). An update then takes 0.7-0.77x the wall on 2 cores
+# (397 against 574 ms and 346 against 450 ms, best of 4 interleaved rounds, 2026-12-25;
+# benchmarks/pipeline_speedup.py; docs/design.md section 7, "Pipelined updates"), so 3,200 updates fit general's budget with a margin for the VM's slower
 # hours; general's curves were still falling at its last update, 2,400. Seed 0 alone, end to
 # end: 28 min 52 s; seeds 0-2 on the 256 held-out maps: 1.101, 1.096, 1.088, 1.095 +- 0.004
 # (README, "Maps never seen"; docs/figures/generalization/pipelined/).
