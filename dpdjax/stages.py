@@ -11,7 +11,7 @@ both devices go on with the same runner. The loop over updates is still one jitt
 
 On a CPU the two devices are XLA host devices that share the machine's cores. The training
 update is a chain of many small operations that leave cores idle, so two chains side by side
-fill them: ``general``'s update takes ~0.6x the wall on 2 cores (docs/design.md section 7,
+fill them: ``general``'s update takes 0.69-0.77x the wall on 2 cores (docs/design.md section 7,
 "Pipelined updates"). The result is the one-device program of the same config to rounding
 (``tests/test_stages.py``). Host devices must be asked for before JAX starts its backends:
 ``python -m dpdjax.train`` does so for a preset with ``pipeline`` (:func:`request_cpu_devices`);
