@@ -1,6 +1,6 @@
 """A pipelined preset's update on two devices against one, and against its unpipelined base.
 
-    python -m benchmarks.pipeline_speedup [--preset general_pipelined] [--base general]
+    python -m benchmarks.pipeline_speedup [--preset general] [--base general_long_final]
         [--updates 5] [--rounds 4] [--out FILE]
 
 Three compiled chunks of ``--updates`` updates, called in ``--rounds`` interleaved rounds in
@@ -25,12 +25,13 @@ from dpdjax.cliutil import OneLineParser, ranged, run_command
 from dpdjax.config import PRESETS
 from dpdjax.errors import UsageError
 from dpdjax.stages import make_chunk as make_staged_chunk
-from dpdjax.stages import place, request_cpu_devices, stage_mesh
+from dpdjax.sharding import replicate
+from dpdjax.stages import request_cpu_devices, stage_mesh
 from dpdjax.timing import interleaved
 from dpdjax.train import init_runner, make_chunk, make_components
 
 
-def measure(preset: str = "general_pipelined", base: str = "general", updates: int = 5, rounds: int = 4) -> dict:
+def measure(preset: str = "general", base: str = "general_long_final", updates: int = 5, rounds: int = 4) -> dict:
     """Best seconds per update of ``base``, of ``preset`` on one device and on two."""
     if jax.device_count() < 2:
         raise UsageError("pipeline_speedup: needs two devices; run it as its own process "
@@ -41,7 +42,7 @@ def measure(preset: str = "general_pipelined", base: str = "general", updates: i
     mesh = stage_mesh()
     rb = init_runner(make_components(cb), jax.random.PRNGKey(0), PRESETS[base].hparams)
     rp = init_runner(make_components(cp), jax.random.PRNGKey(0), hp)
-    rs = place(rp, mesh)
+    rs = replicate(rp, mesh)
     chunks = {base: (make_chunk(cb, updates).lower(rb, PRESETS[base].hparams).compile(), rb, PRESETS[base].hparams),
               f"{preset}, one device": (make_chunk(cp, updates).lower(rp, hp).compile(), rp, hp),
               f"{preset}, two devices": (make_staged_chunk(cp, updates, mesh).lower(rs, hp).compile(), rs, hp)}
@@ -60,9 +61,9 @@ def measure(preset: str = "general_pipelined", base: str = "general", updates: i
 
 def main():
     p = OneLineParser(description=__doc__)
-    p.add_argument("--preset", default="general_pipelined", choices=sorted(k for k, v in PRESETS.items()
+    p.add_argument("--preset", default="general", choices=sorted(k for k, v in PRESETS.items()
                                                                              if v.config.pipeline))
-    p.add_argument("--base", default="general", choices=sorted(PRESETS))
+    p.add_argument("--base", default="general_long_final", choices=sorted(PRESETS))
     p.add_argument("--updates", type=ranged(int, 1), default=5)
     p.add_argument("--rounds", type=ranged(int, 1), default=4)
     p.add_argument("--out", default=None, help="write the result as JSON here")

@@ -1,6 +1,6 @@
 """The tracker's Horner sums stored once against recomputed per derivative entry, in one process.
 
-    python -m benchmarks.tracker_sums [--preset general] [--updates 5] [--rounds 4] [--out FILE]
+    python -m benchmarks.tracker_sums [--preset general_long_final] [--updates 5] [--rounds 4] [--out FILE]
 
 ``dpdjax.estimator._stored`` makes XLA compute the six Horner sums of the environment's
 Newton step once per step; without it (``estimator._STORE_SUMS = False``, the former program)
@@ -21,7 +21,7 @@ from dpdjax.cliutil import OneLineParser, run_command
 from dpdjax.config import PRESETS
 
 
-def measure(preset: str = "general", updates: int = 5, rounds: int = 4) -> dict:
+def measure(preset: str = "general_long_final", updates: int = 5, rounds: int = 4) -> dict:
     return measure_variants("tracker_sums", preset, updates, rounds)
 
 

@@ -1,6 +1,6 @@
 """A preset's training update compiled two ways, both timed in interleaved rounds in one process.
 
-    python -m benchmarks.update_variants --compare {tracker_sums,threefry} [--preset general]
+    python -m benchmarks.update_variants --compare {tracker_sums,threefry} [--preset general_long_final]
         [--updates 5] [--rounds 4] [--out FILE]
 
 Comparisons (each pair computes the same model; only how XLA:CPU runs it differs):
@@ -66,7 +66,7 @@ COMPARISONS: Dict[str, Tuple[Tuple[str, Callable[[], contextlib.AbstractContextM
 }
 
 
-def measure(compare: str, preset: str = "general", updates: int = 5, rounds: int = 4) -> dict:
+def measure(compare: str, preset: str = "general_long_final", updates: int = 5, rounds: int = 4) -> dict:
     """Best seconds per update of the two programs of ``COMPARISONS[compare]`` (the first is the
     baseline: ``speedup`` = its time over the second's)."""
     config, hp = PRESETS[preset].config, PRESETS[preset].hparams
@@ -103,7 +103,7 @@ def report(r: dict, out: str | None) -> None:
 
 
 def add_arguments(p, presets) -> None:
-    p.add_argument("--preset", default="general", choices=sorted(presets))
+    p.add_argument("--preset", default="general_long_final", choices=sorted(presets))
     p.add_argument("--updates", type=ranged(int, 1), default=5)
     p.add_argument("--rounds", type=ranged(int, 1), default=4)
     p.add_argument("--out", default=None, help="write the result as JSON here")

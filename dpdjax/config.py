@@ -304,22 +304,38 @@ def _general_400_config(n_stations: int) -> TrainConfig:
                                n_updates=400)
 
 
-def _general_config(n_stations: int) -> TrainConfig:
-    # The generalist as `general` trains it: the task of _general_400_config with paper_fast's
-    # learner (GRU / MLP width 32, one epoch in four minibatches, _GENERAL_HPARAMS' three times
-    # the learning rate), 2,400 updates on the final bound's bonus (shaping "terminal_bonus") and
-    # the parameters' moving average (rho 0.97) as the policy: the recipe general_long_final
-    # found best (docs/figures/generalization/curves/compare_recipes.md).
+def _general_2400_config(n_stations: int) -> TrainConfig:
+    # The task of _general_400_config with paper_fast's learner (GRU / MLP width 32, one epoch in
+    # four minibatches, _GENERAL_HPARAMS' three times the learning rate), 2,400 updates on the
+    # final bound's bonus (shaping "terminal_bonus") and the parameters' moving average (rho
+    # 0.97) as the policy: the recipe general_long_final found best
+    # (docs/figures/generalization/curves/compare_recipes.md).
     return dataclasses.replace(_general_400_config(n_stations), hidden=32, n_epochs=1, n_minibatches=4,
                                n_updates=2400, param_average=0.97, shaping="terminal_bonus")
+
+
+def _general_config(n_stations: int) -> TrainConfig:
+    # The generalist as `general` trains it: _general_2400_config pipelined (TrainConfig.pipeline:
+    # each update learns from the rollout of the update before it while its own rollout runs
+    # beside the learning on a second device, dpdjax.stages), 3,200 updates in the wall 2,400
+    # took unpipelined (general_pipelined below has the measurements).
+    return dataclasses.replace(_general_2400_config(n_stations), pipeline=True, n_updates=3200)
 
 
 _GENERAL_HPARAMS = dataclasses.replace(_PAPER_HPARAMS, lr=3e-3)
 GENERAL_PRESETS = {3: "general", 4: "general_l4", 5: "general_l5"}  # station count -> preset
 PRESETS.update({name: Preset(name, _general_config(L), _GENERAL_HPARAMS,
-                             description=f"{L} stations on maps never seen (random regions and emitter), 2,400 updates"
-                             + (", 29-39 min alone on 2 cores" if L == 3 else ""))
+                             description=f"{L} stations on maps never seen (random regions and emitter), 3,200 "
+                             "pipelined updates" + (", 29 min alone on 2 cores" if L == 3 else ""))
                 for L, name in GENERAL_PRESETS.items()})
+# The unpipelined recipe of 2,400 updates, kept to reproduce the results trained with it
+# (general, general_l4 and general_l5 named it from 2026-12-24 to 2026-12-25; general_long_final
+# is its 3-station preset, defined below with the recipes it was chosen from).
+GENERAL_2400_PRESETS = {4: "general_l4_2400", 5: "general_l5_2400"}
+PRESETS.update({name: Preset(name, _general_2400_config(L), _GENERAL_HPARAMS,
+                             description=f"{L} stations on maps never seen, 2,400 updates unpipelined (general_l{L} "
+                             "until 2026-12-25)")
+                for L, name in GENERAL_2400_PRESETS.items()})
 # The first recipe, kept to reproduce the results trained with it (general, general_l4 and
 # general_l5 named it until 2026-12-24): the paper's learner (width 64, two epochs in two
 # minibatches, lr 1e-3) for 400 updates under exact shaping.
@@ -390,16 +406,18 @@ PRESETS["general_lean"] = Preset(
     "general_lean", dataclasses.replace(PRESETS["general_long_final"].config, n_envs=96),
     PRESETS["general_fast"].hparams,
     description="general_long_final on 96 episodes per update (four minibatches of 24)")
-# general's recipe pipelined (TrainConfig.pipeline): each update learns from the rollout of the
-# update before it, while its own rollout runs beside the learning on a second device
-# (dpdjax.stages; XLA host devices on a CPU). An update then takes 0.7-0.77x the wall on 2 cores
-# (397 against 574 ms and 346 against 450 ms, best of 4 interleaved rounds, 2026-12-25;
-# benchmarks/pipeline_speedup.py; docs/design.md section 7, "Pipelined updates"), so 3,200 updates fit general's budget with a margin for the VM's slower
-# hours; general's curves were still falling at its last update, 2,400. Seed 0 alone, end to
-# end: 28 min 52 s; seeds 0-2 on the 256 held-out maps: 1.101, 1.096, 1.088, 1.095 +- 0.004
-# (README, "Maps never seen"; docs/figures/generalization/pipelined/).
+# general_long_final's recipe pipelined (TrainConfig.pipeline): each update learns from the
+# rollout of the update before it, while its own rollout runs beside the learning on a second
+# device (dpdjax.stages; XLA host devices on a CPU). An update then takes 0.7-0.77x the wall on
+# 2 cores (397 against 574 ms and 346 against 450 ms, best of 4 interleaved rounds, 2026-12-25;
+# benchmarks/pipeline_speedup.py; docs/design.md section 7, "Pipelined updates"), so 3,200
+# updates fit general's budget where 2,400 did only on the VM's faster hours, and
+# general_long_final's curves were still falling at its last update, 2,400. Seed 0 alone, end
+# to end: 28 min 52 s; seeds 0-2 on the 256 held-out maps: 1.101, 1.096, 1.088, 1.095 +- 0.004
+# (README, "Maps never seen"; docs/figures/generalization/pipelined/). general since
+# 2026-12-25 (the same TrainConfig and HParams); the name stays for the runs trained under it.
 PRESETS["general_pipelined"] = Preset(
-    "general_pipelined", dataclasses.replace(_general_config(3), pipeline=True, n_updates=3200), _GENERAL_HPARAMS,
+    "general_pipelined", _general_config(3), _GENERAL_HPARAMS,
     description="general pipelined over two devices (each update learns from the previous rollout), 3,200 updates")
 # The same learner with a critic that reads the truth while training (an asymmetric
 # actor-critic, dpdjax.privileged): the policy still sees the observations alone.

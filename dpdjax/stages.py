@@ -26,7 +26,7 @@ from typing import Callable, Optional, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import Mesh, PartitionSpec
 
 from dpdjax.config import PRESETS, HParams, TrainConfig
 from dpdjax.train import SAMPLE, Components, RunnerState, advance, learn, make_components, rollout, run_updates
@@ -58,11 +58,12 @@ def request_cpu_devices(n: int = N_STAGES) -> bool:
     return True
 
 
-def request_for_argv(argv: Sequence[str]) -> bool:
+def request_for_argv(argv: Sequence[str], flag: str = "--preset") -> bool:
     """:func:`request_cpu_devices` if the command line ``argv`` names a preset with ``pipeline``
-    (``--preset NAME`` or ``--preset=NAME``); what ``python -m dpdjax.train`` calls first."""
-    names = [b for a, b in zip(argv, argv[1:]) if a == "--preset"] + [
-        a.split("=", 1)[1] for a in argv if a.startswith("--preset=")]
+    under ``flag`` (``--preset NAME`` or ``--preset=NAME``); what ``python -m dpdjax.train``
+    (and ``python -m experiments.generalist_curves``, with ``--training``) calls first."""
+    names = [b for a, b in zip(argv, argv[1:]) if a == flag] + [
+        a.split("=", 1)[1] for a in argv if a.startswith(flag + "=")]
     if names and names[-1] in PRESETS and PRESETS[names[-1]].config.pipeline:
         return request_cpu_devices()
     return False
@@ -100,8 +101,3 @@ def make_chunk(config: TrainConfig, n_updates: int, stages: Mesh, report: Callab
     step = jax.shard_map(lambda r, hp: stage_step(parts, r, hp), mesh=stages, in_specs=(spec, spec),
                          out_specs=(spec, spec), check_vma=False)
     return jax.jit(lambda runner, hp: run_updates(parts, runner, hp, n_updates, report, step=step))
-
-
-def place(tree, stages: Mesh):
-    """Every leaf of ``tree``, whole, on both devices of ``stages``."""
-    return jax.device_put(tree, NamedSharding(stages, PartitionSpec()))

@@ -27,7 +27,7 @@ from dpdjax.runio import (CHECKPOINTS, CONFIG_FILE, METRICS_FILE, SUMMARY_FILE, 
 from dpdjax.sharding import episode_mesh, replicate, to_host
 from dpdjax.signals import Guard
 from dpdjax.stages import make_chunk as make_staged_chunk
-from dpdjax.stages import place, stage_mesh
+from dpdjax.stages import stage_mesh
 from dpdjax.train import init_runner, make_chunk, make_components
 
 
@@ -134,7 +134,7 @@ def train_run(out: str, config: TrainConfig, hparams: HParams, *, preset: str, s
         step, runner = restore_latest(manager, runner)
         rows = read_metrics(os.path.join(out, METRICS_FILE), step)
     if stages is not None:
-        runner = place(runner, stages)
+        runner = replicate(runner, stages)
 
     try:
         return _train_and_evaluate(out, config, hparams, preset=preset, seed=seed, runner=runner, rows=rows,

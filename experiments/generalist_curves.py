@@ -14,7 +14,11 @@ another key chain, fold_in(PRNGKey(K), i), to score the same trainings on fresh 
 updates, in compiled chunks of gcd(``--every``, 10) updates instead of ``chunk_updates``).
 Every ``--every`` updates (and after the last) the greedy policy is scored on the maps: the
 parameters themselves and, where the preset keeps one (``TrainConfig.param_average``), their
-moving average, the policy a run deploys. Training time excludes the evaluations.
+moving average, the policy a run deploys. Training time excludes the evaluations. A pipelined
+preset (``TrainConfig.pipeline``, e.g. ``general``) trains each update's two halves side by side
+on two devices (:mod:`dpdjax.stages`) when there are two: run as a command with such a
+``--training``, this module asks JAX for two host devices before it starts; otherwise the same
+algorithm runs on one device (each curve records ``pipeline_devices``, as a run's summary does).
 
 Per point: the ratio to the oracle (mean, standard error over maps, median, 90th percentile),
 the difference to sense and search paired by map, the fraction of final stations in low-SNR
@@ -38,6 +42,12 @@ policy's parameters after the last update, DIR/generalist_curves_<training>[_nai
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # a pipelined --training preset's two host devices, before the imports below start JAX
+    import sys
+
+    from dpdjax.stages import request_for_argv
+    request_for_argv(sys.argv[1:], flag="--training")
+
 import dataclasses
 import json
 import math
@@ -54,6 +64,9 @@ from dpdjax.env import EnvParams
 from dpdjax.errors import UsageError
 from dpdjax.evaluation import HELDOUT_MAP_SEED, evaluate, heldout_worlds, run_sense_and_search
 from dpdjax.plotting import new_figure
+from dpdjax.sharding import replicate
+from dpdjax.stages import make_chunk as make_staged_chunk
+from dpdjax.stages import stage_mesh
 from dpdjax.train import init_runner, make_chunk, make_components
 from experiments import cli, stats
 from experiments.generalization import (GENERALIZATION_PRESETS, ORACLE, SEARCH, TARGET_RATIO, check_same_maps,
@@ -102,18 +115,22 @@ def curve(name: str, seed: int, n_maps: int, every: int, maps, key, oracle, sear
           updates: int | None = None, naive: bool = False, save: Path | None = None) -> dict:
     """Train preset ``name`` (``updates`` of them: default the preset's; ``naive``: without
     messages) from ``seed``, scoring the policy every ``every`` updates; ``save``: write the
-    deployed policy's parameters after the last update there (msgpack)."""
+    deployed policy's parameters after the last update there (msgpack). A pipelined preset
+    trains on two devices where there are two (:mod:`dpdjax.stages`) and is scored on one."""
     preset = PRESETS[name]
     config = dataclasses.replace(preset.config, eval_episodes=n_maps, comm=preset.config.comm and not naive,
                                  n_updates=preset.config.n_updates if updates is None else updates)
     hp = preset.hparams
-    runner = init_runner(make_components(config), jax.random.PRNGKey(seed), hp)
+    stages = stage_mesh() if config.pipeline and jax.device_count() >= 2 else None
+    runner = replicate(init_runner(make_components(config), jax.random.PRNGKey(seed), hp), stages)
+    one = (lambda tree: tree) if stages is None else (lambda tree: jax.device_put(tree, jax.devices()[0]))
     chunks = {}
     points, train_s, size = [], 0.0, math.gcd(every, 10)
     while int(runner.update) < config.n_updates:
         n = min(size, config.n_updates - int(runner.update))
         if n not in chunks:
-            chunks[n] = make_chunk(config, n).lower(runner, hp).compile()
+            chunk = make_chunk(config, n) if stages is None else make_staged_chunk(config, n, stages)
+            chunks[n] = chunk.lower(runner, hp).compile()
         t0 = time.perf_counter()
         runner, metrics = chunks[n](runner, hp)
         jax.block_until_ready(runner)
@@ -122,9 +139,9 @@ def curve(name: str, seed: int, n_maps: int, every: int, maps, key, oracle, sear
             continue
         point = dict(update=int(runner.update), train_s=train_s,
                      train_final_bound_m=float(np.mean(np.asarray(metrics["final_bound"]))),
-                     params=score(config, runner.params, maps, key, oracle, search_ratio, emitters))
+                     params=score(config, one(runner.params), maps, key, oracle, search_ratio, emitters))
         if runner.average is not None:
-            point["average"] = score(config, runner.average, maps, key, oracle, search_ratio, emitters)
+            point["average"] = score(config, one(runner.average), maps, key, oracle, search_ratio, emitters)
         deployed = deployed_score(point)
         print(f"{name} seed {seed} update {point['update']} ({train_s:.0f} s): ratio {deployed['ratio_mean']:.3f} "
               f"± {deployed['ratio_se']:.3f}, minus sense and search "
@@ -133,7 +150,8 @@ def curve(name: str, seed: int, n_maps: int, every: int, maps, key, oracle, sear
     if save is not None:
         deployed = runner.params if runner.average is None else runner.average
         save.write_bytes(serialization.msgpack_serialize(jax.device_get(deployed)))
-    return dict(seed=seed, points=points, train_wall_s=train_s)
+    return dict(seed=seed, points=points, train_wall_s=train_s,
+                pipeline_devices=0 if not config.pipeline else 1 if stages is None else 2)
 
 
 def _output(path, flag: str, training: str, naive: bool) -> dict:

@@ -14,7 +14,7 @@ import pytest
 from dpdjax.baselines.adaptive import SearchConfig, ring_slots, search_step, sense_and_search
 from dpdjax.baselines.gradient import analytic_optimum_bound
 from dpdjax.cli import evaluate_main
-from dpdjax.config import GENERAL_400_PRESETS, GENERAL_PRESETS, PRESETS, TrainConfig
+from dpdjax.config import GENERAL_2400_PRESETS, GENERAL_400_PRESETS, GENERAL_PRESETS, PRESETS, TrainConfig
 from dpdjax.env import EnvConfig, EnvParams, LocationEnv, action_displacements
 from dpdjax.errors import UsageError
 from dpdjax.evaluation import heldout_worlds
@@ -29,14 +29,20 @@ def test_general_presets_are_the_generalist_task():
         assert c.env.n_stations == L and c.env.t_max == 100
         assert c.random_worlds and c.random_emitter and c.ring_regions >= 1 and c.env.share_estimate
     assert not PRESETS["paper"].config.random_worlds  # the paper preset stays the single-map scenario
-    # general is general_long_final's recipe; general_400 keeps the first one reproducible
+    # general is general_pipelined (general_long_final's recipe pipelined, 3,200 updates);
+    # general_400 and the 2,400-update presets keep the earlier recipes reproducible
+    gp = PRESETS["general_pipelined"]
+    assert (PRESETS["general"].config, PRESETS["general"].hparams) == (gp.config, gp.hparams)
     glf = PRESETS["general_long_final"]
-    assert (PRESETS["general"].config, PRESETS["general"].hparams) == (glf.config, glf.hparams)
+    assert gp.config == dataclasses.replace(glf.config, pipeline=True, n_updates=3200) and gp.hparams == glf.hparams
+    earlier = {**GENERAL_2400_PRESETS, 3: "general_long_final"}
     for L, name in GENERAL_400_PRESETS.items():
-        old, new = PRESETS[name].config, PRESETS[GENERAL_PRESETS[L]].config
-        assert old.env == new.env and old.map_kwargs == new.map_kwargs and old.random_worlds
+        old, mid, new = PRESETS[name].config, PRESETS[earlier[L]].config, PRESETS[GENERAL_PRESETS[L]].config
+        assert old.env == mid.env == new.env and old.map_kwargs == mid.map_kwargs == new.map_kwargs and old.random_worlds
         assert (old.n_updates, old.hidden, old.n_epochs, old.shaping) == (400, 64, 2, "exact")
-        assert (new.n_updates, new.hidden, new.n_epochs, new.shaping) == (2400, 32, 1, "terminal_bonus")
+        assert (mid.n_updates, mid.hidden, mid.n_epochs, mid.shaping, mid.pipeline) == (2400, 32, 1, "terminal_bonus", False)
+        assert new == dataclasses.replace(mid, pipeline=True, n_updates=3200)
+        assert PRESETS[earlier[L]].hparams == PRESETS[GENERAL_PRESETS[L]].hparams
     with pytest.raises(ValueError, match="ring_regions"):
         TrainConfig(random_worlds=True, n_regions=2, ring_regions=3)
     with pytest.raises(ValueError, match="ring_regions"):

@@ -31,13 +31,14 @@ SCRIPT = textwrap.dedent("""
     jax.config.update("jax_num_cpu_devices", 2)
     import numpy as np
     from dpdjax.config import HParams
-    from dpdjax.stages import make_chunk, place, stage_mesh
+    from dpdjax.sharding import replicate
+    from dpdjax.stages import make_chunk, stage_mesh
     from dpdjax.train import init_runner, make_components
     from test_stages import TINY
 
     assert jax.device_count() == 2, jax.device_count()
     mesh = stage_mesh()
-    runner = place(init_runner(make_components(TINY), jax.random.PRNGKey(3), HParams()), mesh)
+    runner = replicate(init_runner(make_components(TINY), jax.random.PRNGKey(3), HParams()), mesh)
     runner, metrics = make_chunk(TINY, 3, mesh)(runner, HParams())
     print(json.dumps(dict(metrics={k: np.asarray(v).tolist() for k, v in metrics.items()},
                           params=[np.asarray(x).ravel().tolist() for x in jax.tree.leaves(runner.params)],
@@ -105,8 +106,9 @@ def test_stages_need_two_devices_and_the_command_line_asks_for_them():
     jax.devices()  # the backends are up: nothing below can change this process's devices
     with pytest.raises(ValueError, match="pipeline"):
         stage_mesh(jax.devices()[:1])
-    assert PRESETS["general_pipelined"].config.pipeline and not PRESETS["general"].config.pipeline
-    assert not request_for_argv(["--preset", "general", "--out", "x"])  # not pipelined: nothing asked
+    assert PRESETS["general"].config.pipeline and not PRESETS["general_long_final"].config.pipeline
+    assert not request_for_argv(["--preset", "general_long_final", "--out", "x"])  # not pipelined: nothing asked
     assert not request_for_argv(["--out", "x"])
+    assert not request_for_argv(["--preset", "general"], flag="--training")  # another flag's preset
     # Here the backends are up with one device: asking changes nothing and says so.
     assert request_for_argv(["--preset=general_pipelined"]) is (len(jax.devices("cpu")) >= 2)

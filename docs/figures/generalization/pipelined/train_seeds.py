@@ -26,7 +26,8 @@ import numpy as np  # noqa: E402
 from jax.sharding import PartitionSpec  # noqa: E402
 
 from dpdjax.config import PRESETS  # noqa: E402
-from dpdjax.stages import place, stage_mesh, stage_step  # noqa: E402
+from dpdjax.sharding import replicate  # noqa: E402
+from dpdjax.stages import stage_mesh, stage_step  # noqa: E402
 from dpdjax.train import init_runner, make_components  # noqa: E402
 
 PRESET = "general_pipelined"
@@ -56,7 +57,7 @@ def main():
         return jax.lax.scan(body, runner, None, length=CHUNK)
 
     keys = jnp.stack([jax.random.PRNGKey(s) for s in a.seeds])
-    runner = place(jax.jit(jax.vmap(lambda k: init_runner(parts, k, hp)))(keys), mesh)
+    runner = replicate(jax.jit(jax.vmap(lambda k: init_runner(parts, k, hp)))(keys), mesh)
     run = jax.jit(chunk)
     bounds, t0 = [], time.perf_counter()
 
