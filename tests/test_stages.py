@@ -15,12 +15,14 @@ import jax
 import numpy as np
 import pytest
 
-from dpdjax.config import PRESETS, HParams, TrainConfig
+from dpdjax.config import PRESETS, HParams, Preset, TrainConfig
 from dpdjax.env import EnvConfig
 from dpdjax.errors import UsageError
+from dpdjax.evaluation import heldout_worlds
 from dpdjax.stages import request_for_argv, stage_mesh
 from dpdjax.train import init_runner, make_chunk, make_components, rollout
 from dpdjax.training_run import train_run
+from experiments import generalist_curves
 
 TINY = TrainConfig(env=EnvConfig(t_max=4), n_envs=16, n_updates=4, n_epochs=1, n_minibatches=2, hidden=8,
                    message_dim=2, chunk_updates=2, eval_episodes=16, pipeline=True, param_average=0.9)
@@ -112,3 +114,46 @@ def test_stages_need_two_devices_and_the_command_line_asks_for_them():
     assert not request_for_argv(["--preset", "general"], flag="--training")  # another flag's preset
     # Here the backends are up with one device: asking changes nothing and says so.
     assert request_for_argv(["--preset=general_pipelined"]) is (len(jax.devices("cpu")) >= 2)
+
+
+CURVE_SCRIPT = textwrap.dedent("""
+    import jax
+    jax.config.update("jax_num_cpu_devices", 2)
+    import json
+    from test_stages import curve_of_tiny
+    print(json.dumps(curve_of_tiny()))
+""")
+
+
+def curve_of_tiny() -> dict:
+    """experiments.generalist_curves' training of a tiny pipelined preset on random maps, four
+    updates scored on 8 held-out maps after the last: its devices, training metric and ratios."""
+    config = dataclasses.replace(TINY, random_worlds=True, random_emitter=True)
+    PRESETS["tiny_pipelined_maps"] = Preset("tiny_pipelined_maps", config, HParams())
+    maps = heldout_worlds(8, **config.map_kwargs)
+    ones = np.ones(8)
+    c = generalist_curves.curve("tiny_pipelined_maps", 0, 8, 4, maps, jax.random.PRNGKey(1), ones, ones,
+                                np.asarray(maps.emitter), updates=4)
+    point = c["points"][-1]
+    return dict(devices=c["pipeline_devices"], update=point["update"], train_final=point["train_final_bound_m"],
+                bounds=point["average"]["ratios"])
+
+
+def test_generalist_curves_trains_a_pipelined_preset_on_two_devices():
+    """experiments.generalist_curves trains a pipelined preset on the two stages when there are
+    two devices (a subprocess) and on one here, to the same training metric."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=os.pathsep.join(
+        [os.path.dirname(os.path.abspath(__file__)), root, os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.Popen([sys.executable, "-c", CURVE_SCRIPT], env=env, cwd=root, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        here = curve_of_tiny()
+    finally:
+        PRESETS.pop("tiny_pipelined_maps", None)
+    stdout, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 0, stderr[-3000:]
+    staged = json.loads(stdout.strip().splitlines()[-1])
+    assert (staged["devices"], here["devices"]) == (2, 1) and staged["update"] == here["update"] == 4
+    np.testing.assert_allclose(staged["train_final"], here["train_final"], rtol=1e-4)
+    np.testing.assert_allclose(np.mean(staged["bounds"]), np.mean(here["bounds"]), rtol=1e-2)
