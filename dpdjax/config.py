@@ -326,7 +326,7 @@ _GENERAL_HPARAMS = dataclasses.replace(_PAPER_HPARAMS, lr=3e-3)
 GENERAL_PRESETS = {3: "general", 4: "general_l4", 5: "general_l5"}  # station count -> preset
 PRESETS.update({name: Preset(name, _general_config(L), _GENERAL_HPARAMS,
                              description=f"{L} stations on maps never seen (random regions and emitter), 3,200 "
-                             "pipelined updates" + (", 29 min alone on 2 cores" if L == 3 else ""))
+                             "pipelined updates" + (", 26-29 min alone on 2 cores" if L == 3 else ""))
                 for L, name in GENERAL_PRESETS.items()})
 # The unpipelined recipe of 2,400 updates, kept to reproduce the results trained with it
 # (general, general_l4 and general_l5 named it from 2026-12-24 to 2026-12-25; general_long_final
@@ -413,9 +413,12 @@ PRESETS["general_lean"] = Preset(
 # benchmarks/pipeline_speedup.py; docs/design.md section 7, "Pipelined updates"), so 3,200
 # updates fit general's budget where 2,400 did only on the VM's faster hours, and
 # general_long_final's curves were still falling at its last update, 2,400. Seed 0 alone, end
-# to end: 28 min 52 s; seeds 0-2 on the 256 held-out maps: 1.101, 1.096, 1.088, 1.095 +- 0.004
-# (README, "Maps never seen"; docs/figures/generalization/pipelined/). general since
+# to end: 28 min 52 s, and 26 min 28 s as `--preset general` (the same parameters bit for
+# bit); seeds 0-2 on the 256 held-out maps: 1.101, 1.096, 1.088, 1.095 +- 0.004 (README,
+# "Maps never seen"; docs/figures/generalization/pipelined/). general since
 # 2026-12-25 (the same TrainConfig and HParams); the name stays for the runs trained under it.
+# Its naive seeds: 1.127, 1.152, 1.129 (messages vs naive Welch p = 0.024;
+# docs/figures/generalization/general/).
 PRESETS["general_pipelined"] = Preset(
     "general_pipelined", _general_config(3), _GENERAL_HPARAMS,
     description="general pipelined over two devices (each update learns from the previous rollout), 3,200 updates")
