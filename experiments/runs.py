@@ -162,12 +162,14 @@ def load_policy(json_path: Path, seed: int) -> Tuple[TrainConfig, dict]:
 
 
 def same_training(output: dict, training: str) -> bool:
-    """Whether a :mod:`experiments.generalist_curves` output was trained by preset ``training``:
-    under that name, or under another name with that preset's TrainConfig and HParams (a preset
+    """Whether a :mod:`experiments.generalist_curves` output was trained by preset ``training``
+    as it is now: with that preset's TrainConfig and HParams, under its name or another (a preset
     renamed or defined twice trains the same program, e.g. ``general`` and
-    ``general_long_final``)."""
-    if output.get("training") == training:
-        return True
+    ``general_pipelined``). An output saved under the name before the preset's recipe changed
+    (``general`` was ``general_long_final``'s recipe until 2026-12-25) is not; one that records
+    no config (an older format) is judged by its name alone."""
+    if "training_config" not in output or "training_hparams" not in output:
+        return output.get("training") == training
     try:
         config = config_from_dict(output["training_config"])
         hp = hparams_from_dict(output["training_hparams"])

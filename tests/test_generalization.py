@@ -7,7 +7,9 @@ import re
 import numpy as np
 import pytest
 
+from dpdjax.config import PRESETS, config_to_dict, hparams_to_dict
 from experiments import generalization as g
+from experiments.runs import same_training
 
 
 @pytest.fixture(scope="module")
@@ -225,3 +227,17 @@ def test_training_override_must_be_for_the_same_maps(tmp_path, capsys):
         assert run_command(g.main, ["--preset", "quick", "--training", training, "--out", str(tmp_path / training)]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith(f"error: {words}") and "\n" not in err, err
+
+
+def test_an_output_counts_as_a_presets_training_only_with_its_config():
+    """same_training: the preset's TrainConfig and HParams under any name; an output saved under
+    the name with another recipe (general before it was pipelined) is not that training."""
+    def output(name, preset):
+        return dict(training=name, training_config=config_to_dict(PRESETS[preset].config),
+                    training_hparams=hparams_to_dict(PRESETS[preset].hparams))
+
+    assert same_training(output("general", "general"), "general")
+    assert same_training(output("general_pipelined", "general"), "general")  # renamed: the same program
+    assert not same_training(output("general", "general_long_final"), "general")  # the former recipe
+    assert same_training(output("general", "general_long_final"), "general_long_final")
+    assert same_training(dict(training="general"), "general") and not same_training(dict(training="x"), "general")
