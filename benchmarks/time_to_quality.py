@@ -16,7 +16,12 @@ Configurations:
 * ``paper_fast``: the user preset ``PRESETS["paper_fast"]`` (the fast environment, narrower
   networks, one epoch in four minibatches, three times the learning rate, 400 updates, the
   final bound's bonus ``shaping="terminal_bonus"``); with
-  ``--quick``, the test preset with those changes (:func:`successor_changes`).
+  ``--quick``, the test preset with those changes (:func:`successor_changes`);
+* ``paper_fast_pipelined``: ``PRESETS["paper_fast_pipelined"]``, paper_fast with pipelined
+  updates (``TrainConfig.pipeline``: each update learns from the previous update's rollout), its
+  two halves side by side on two XLA host devices (:mod:`dpdjax.stages`; the process asks for
+  them before JAX starts, so this configuration runs alone in its process: ``--include`` the
+  others' output). Its curves record ``pipeline_devices``.
 
 Each configuration trains for its preset's updates unless ``--updates`` sets them for all.
 Each (configuration, seed) trains from ``PRNGKey(seed)`` in chunks of ``--eval-every`` updates
@@ -38,6 +43,13 @@ exceeds where stations drift off late in the episode) and ``OUT/time_to_quality.
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # the pipelined successor's two host devices, before the imports below start JAX
+    import sys
+
+    if "paper_fast_pipelined" in sys.argv[1:]:
+        from dpdjax.stages import request_cpu_devices
+        request_cpu_devices()
+
 import dataclasses
 import datetime
 import json
@@ -51,16 +63,20 @@ import numpy as np
 
 from dpdjax.cliutil import OneLineParser, ranged, run_command
 from dpdjax.config import PRESETS, HParams, TrainConfig
+from dpdjax.errors import UsageError
 from dpdjax.evaluation import clumped, evaluate
 from dpdjax.plotting import new_figure
 from dpdjax.runio import atomic_write_json
-from dpdjax.train import init_runner, make_chunk, make_components
+from dpdjax.sharding import replicate
+from dpdjax.stages import chunk_for, on_first_device, pipeline_devices, stages_for
+from dpdjax.train import init_runner, make_components
 from experiments import stats
 
 DEFAULT_OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "time_to_quality")
 ORACLE_M = 2.799  # gradient oracle on the default map, 3 stations (README, "Baselines")
 THRESHOLD_M = 1.05 * ORACLE_M  # "reached": the first greedy evaluation at or below this
-CONFIGS = ("reference", "fast", "paper_fast")
+CONFIGS = ("reference", "fast", "paper_fast", "paper_fast_pipelined")
+PIPELINED = "paper_fast_pipelined"  # trains on two XLA host devices (dpdjax.stages): its own process
 
 
 def configuration(name: str, preset: str = "paper") -> Tuple[TrainConfig, HParams]:
@@ -69,11 +85,11 @@ def configuration(name: str, preset: str = "paper") -> Tuple[TrainConfig, HParam
     config, hparams = PRESETS[preset].config, PRESETS[preset].hparams
     if name == "fast":
         return dataclasses.replace(config, env=config.env.fast()), hparams
-    if name == "paper_fast":
+    if name in ("paper_fast", PIPELINED):
         if preset == "paper":
-            return PRESETS["paper_fast"].config, PRESETS["paper_fast"].hparams
+            return PRESETS[name].config, PRESETS[name].hparams
         changes, hp_changes = successor_changes()
-        return (dataclasses.replace(config, env=config.env.fast(), **changes),
+        return (dataclasses.replace(config, env=config.env.fast(), pipeline=name == PIPELINED, **changes),
                 dataclasses.replace(hparams, **hp_changes))
     if name != "reference":
         raise ValueError(f"configs: must be among {CONFIGS}, got {name!r}")
@@ -95,18 +111,19 @@ def curve(name: str, seed: int, eval_every: int, updates: int, preset: str, log=
     config, hp = configuration(name, preset)
     config = dataclasses.replace(config, n_updates=updates or config.n_updates)
     updates = config.n_updates
-    runner = init_runner(make_components(config), jax.random.PRNGKey(seed), hp)
+    stages = stages_for(config)  # two stages for a pipelined config where two devices are visible
+    runner = replicate(init_runner(make_components(config), jax.random.PRNGKey(seed), hp), stages)
     t0 = time.perf_counter()
-    chunk = make_chunk(config, eval_every).lower(runner, hp).compile()
+    chunk = chunk_for(config, eval_every, stages).lower(runner, hp).compile()
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(evaluate(config, runner.policy))  # compile the evaluation before the clock
+    jax.block_until_ready(evaluate(config, on_first_device(runner.policy, stages)))  # compiled before the clock
     wall, points = 0.0, []
     for done in range(eval_every, updates + 1, eval_every):
         t0 = time.perf_counter()
         runner, metrics = chunk(runner, hp)
         jax.block_until_ready(runner.params)
         wall += time.perf_counter() - t0
-        greedy, _ = evaluate(config, runner.policy)
+        greedy, _ = evaluate(config, on_first_device(runner.policy, stages))
         bounds = np.asarray(greedy.bounds)  # [T, N]
         bound = float(bounds[-1].mean())
         sharing = float(clumped(np.asarray(greedy.stations[-1])).mean())
@@ -117,6 +134,7 @@ def curve(name: str, seed: int, eval_every: int, updates: int, preset: str, log=
         log(f"  {name} seed {seed}: update {done:4d}  {wall:7.1f} s  greedy {bound:.3f} m")
     steps = updates * config.env_steps_per_update
     return dict(config=name, seed=seed, updates=updates, compile_s=compile_s, train_wall_s=wall, env_steps=steps,
+                pipeline_devices=pipeline_devices(config, stages),
                 env_steps_per_s=steps / wall, final_greedy_bound_m=points[-1]["greedy_final_bound_m"], points=points)
 
 
@@ -130,7 +148,8 @@ def first_reach(points: List[Dict], threshold: float) -> Dict | None:
 def plot(runs: List[Dict], threshold: float, path: str) -> None:
     fig = new_figure(figsize=(7, 4.2))
     ax = fig.add_subplot(1, 1, 1)
-    colours = {"reference": "tab:blue", "fast": "tab:orange", "paper_fast": "tab:green"}
+    colours = {"reference": "tab:blue", "fast": "tab:orange", "paper_fast": "tab:green",
+               PIPELINED: "tab:purple"}
     for r in runs:
         xs = [p["train_wall_s"] for p in r["points"]]
         ys = [p["greedy_final_bound_m"] for p in r["points"]]
@@ -161,6 +180,10 @@ def main(argv=None) -> int:
     preset = "test" if a.quick else "paper"
     eval_every = 2 if a.quick else a.eval_every
     updates = 4 if a.quick else a.updates
+    if PIPELINED in a.configs and len(a.configs) > 1:
+        raise UsageError(f"--configs: {PIPELINED} trains on two host devices, so it runs in a process of its "
+                         "own (the others on one device, as their presets run); give it alone and --include "
+                         "the other configurations' time_to_quality.json")
     for name in a.configs:
         n = updates or configuration(name, preset)[0].n_updates
         if n % eval_every:

@@ -289,6 +289,20 @@ PRESETS["paper_fast"] = Preset(
     dataclasses.replace(_PAPER_HPARAMS, lr=3e-3),
     description="the paper's scenario trained for time to quality, ~5 minutes on 2 cores")
 
+# paper_fast pipelined (TrainConfig.pipeline; dpdjax.stages): each update learns from the rollout
+# the update before it collected while it collects the next one, the two halves side by side on
+# two XLA host devices that share the machine's cores. The lag of one update is the learner's
+# only change; an update took 378 against paper_fast's 520 ms (1.37x, best of four interleaved
+# rounds, 2026-12-25 12:24 UTC; python -m benchmarks.pipeline_speedup --preset
+# paper_fast_pipelined --base paper_fast), so 1.3x the updates, 520, fill about paper_fast's wall
+# (benchmarks/time_to_quality.py; benchmarks/README.md).
+PIPELINED_FAST_UPDATES = 520
+PRESETS["paper_fast_pipelined"] = Preset(
+    "paper_fast_pipelined", dataclasses.replace(PRESETS["paper_fast"].config, pipeline=True,
+                                                n_updates=PIPELINED_FAST_UPDATES),
+    PRESETS["paper_fast"].hparams,
+    description="paper_fast pipelined over two devices (each update learns from the previous rollout)")
+
 
 def _general_400_config(n_stations: int) -> TrainConfig:
     # The generalist's task: the paper's stations and moves on a distribution of maps (random

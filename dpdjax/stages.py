@@ -30,6 +30,7 @@ from jax.sharding import Mesh, PartitionSpec
 
 from dpdjax.config import PRESETS, HParams, TrainConfig
 from dpdjax.train import SAMPLE, Components, RunnerState, advance, learn, make_components, rollout, run_updates
+from dpdjax.train import make_chunk as train_make_chunk
 
 STAGES = "stages"  # the mesh axis: device 0 collects rollouts, device 1 learns
 N_STAGES = 2
@@ -42,6 +43,34 @@ def stage_mesh(devices: Optional[Sequence[jax.Device]] = None) -> Mesh:
         raise ValueError(f"pipeline: the two stages need {N_STAGES} devices, {len(devices)} visible "
                          "(on a CPU: jax.config.update('jax_num_cpu_devices', 2) before JAX starts)")
     return Mesh(np.array(devices[:N_STAGES]), (STAGES,))
+
+
+def stages_for(config: TrainConfig) -> Optional[Mesh]:
+    """The two-stage mesh ``config`` trains on in this process: :func:`stage_mesh` for a
+    pipelined config where two devices are visible, else None (the one-device program of the
+    same config, equal to rounding)."""
+    return stage_mesh() if config.pipeline and jax.device_count() >= N_STAGES else None
+
+
+def pipeline_devices(config: TrainConfig, stages: Optional[Mesh]) -> int:
+    """What a run records of how it trained: 0 (no pipeline), 1 (pipelined on one device) or 2."""
+    return 0 if not config.pipeline else 1 if stages is None else N_STAGES
+
+
+def chunk_for(config: TrainConfig, n_updates: int, stages: Optional[Mesh],
+              report: Callable[..., None] | None = None, mesh: Optional[Mesh] = None):
+    """The jitted chunk of ``n_updates`` updates that ``config`` runs here: :func:`make_chunk`
+    on ``stages``, or, when ``stages`` is None, :func:`dpdjax.train.make_chunk` (episodes split
+    over ``mesh`` if given)."""
+    if stages is None:
+        return train_make_chunk(config, n_updates, mesh, report)
+    return make_chunk(config, n_updates, stages, report)
+
+
+def on_first_device(tree, stages: Optional[Mesh]):
+    """``tree`` on device 0 when it was trained on ``stages`` (a staged runner's arrays are
+    replicated on both devices; evaluation and scoring are one-device programs)."""
+    return tree if stages is None else jax.device_put(tree, stages.devices.flat[0])
 
 
 def request_cpu_devices(n: int = N_STAGES) -> bool:

@@ -26,9 +26,8 @@ from dpdjax.runio import (CHECKPOINTS, CONFIG_FILE, METRICS_FILE, SUMMARY_FILE, 
                           run_config, save_checkpoint, write_metrics)
 from dpdjax.sharding import episode_mesh, replicate, to_host
 from dpdjax.signals import Guard
-from dpdjax.stages import make_chunk as make_staged_chunk
-from dpdjax.stages import stage_mesh
-from dpdjax.train import init_runner, make_chunk, make_components
+from dpdjax.stages import chunk_for, on_first_device, pipeline_devices, stages_for
+from dpdjax.train import init_runner, make_components
 
 
 @dataclasses.dataclass
@@ -124,7 +123,7 @@ def train_run(out: str, config: TrainConfig, hparams: HParams, *, preset: str, s
     atomic_write_json(os.path.join(out, CONFIG_FILE), cfg_json)
 
     mesh = episode_mesh(n_dev) if n_dev > 1 else None
-    stages = stage_mesh() if config.pipeline and jax.device_count() >= 2 else None
+    stages = stages_for(config)
     primary = jax.process_index() == 0
     parts = make_components(config, mesh)
     runner = replicate(init_runner(parts, jax.random.PRNGKey(seed), hparams), mesh)
@@ -153,8 +152,7 @@ def _train_and_evaluate(out, config, hparams, *, preset, seed, runner, rows, man
     start_update = int(runner.update)
     bar = Progress(config, start_update, f"{preset}{'' if config.comm else ' (naive)'}") if progress else None
     report = bar.on_update if bar is not None else None
-    chunk_of = ((lambda n: make_staged_chunk(config, n, stages, report)) if stages is not None else
-                (lambda n: make_chunk(config, n, mesh, report)))
+    chunk_of = lambda n: chunk_for(config, n, stages, report, mesh)
     chunk = chunk_of(config.chunk_updates)
     last = config.n_updates % config.chunk_updates
     last_chunk = chunk_of(last) if last else chunk
@@ -190,7 +188,7 @@ def _train_and_evaluate(out, config, hparams, *, preset, seed, runner, rows, man
 
     # EVALUATION on fixed starts: trained (greedy), random policy, initial geometry.
     t0 = time.perf_counter()
-    policy = runner.policy if stages is None else jax.device_put(runner.policy, jax.devices()[0])  # one device
+    policy = on_first_device(runner.policy, stages)
     greedy, rand = to_host(evaluate(config, policy, mesh=mesh))
     summary = dict(
         summarize(greedy, rand),
@@ -201,7 +199,7 @@ def _train_and_evaluate(out, config, hparams, *, preset, seed, runner, rows, man
         updates=int(runner.update),
         device=str(jax.devices()[0]),
         n_devices=n_dev,
-        pipeline_devices=0 if not config.pipeline else 1 if stages is None else 2,
+        pipeline_devices=pipeline_devices(config, stages),
         config=cfg_json,
     )
     if not primary:  # multi-host: process 0 writes the files

@@ -65,9 +65,8 @@ from dpdjax.errors import UsageError
 from dpdjax.evaluation import HELDOUT_MAP_SEED, evaluate, heldout_worlds, run_sense_and_search
 from dpdjax.plotting import new_figure
 from dpdjax.sharding import replicate
-from dpdjax.stages import make_chunk as make_staged_chunk
-from dpdjax.stages import stage_mesh
-from dpdjax.train import init_runner, make_chunk, make_components
+from dpdjax.stages import chunk_for, on_first_device, pipeline_devices, stages_for
+from dpdjax.train import init_runner, make_components
 from experiments import cli, stats
 from experiments.generalization import (GENERALIZATION_PRESETS, ORACLE, SEARCH, TARGET_RATIO, check_same_maps,
                                         geometry, suite_cached)
@@ -121,16 +120,15 @@ def curve(name: str, seed: int, n_maps: int, every: int, maps, key, oracle, sear
     config = dataclasses.replace(preset.config, eval_episodes=n_maps, comm=preset.config.comm and not naive,
                                  n_updates=preset.config.n_updates if updates is None else updates)
     hp = preset.hparams
-    stages = stage_mesh() if config.pipeline and jax.device_count() >= 2 else None
+    stages = stages_for(config)
     runner = replicate(init_runner(make_components(config), jax.random.PRNGKey(seed), hp), stages)
-    one = (lambda tree: tree) if stages is None else (lambda tree: jax.device_put(tree, jax.devices()[0]))
+    one = lambda tree: on_first_device(tree, stages)
     chunks = {}
     points, train_s, size = [], 0.0, math.gcd(every, 10)
     while int(runner.update) < config.n_updates:
         n = min(size, config.n_updates - int(runner.update))
         if n not in chunks:
-            chunk = make_chunk(config, n) if stages is None else make_staged_chunk(config, n, stages)
-            chunks[n] = chunk.lower(runner, hp).compile()
+            chunks[n] = chunk_for(config, n, stages).lower(runner, hp).compile()
         t0 = time.perf_counter()
         runner, metrics = chunks[n](runner, hp)
         jax.block_until_ready(runner)
@@ -151,7 +149,7 @@ def curve(name: str, seed: int, n_maps: int, every: int, maps, key, oracle, sear
         deployed = runner.params if runner.average is None else runner.average
         save.write_bytes(serialization.msgpack_serialize(jax.device_get(deployed)))
     return dict(seed=seed, points=points, train_wall_s=train_s,
-                pipeline_devices=0 if not config.pipeline else 1 if stages is None else 2)
+                pipeline_devices=pipeline_devices(config, stages))
 
 
 def _output(path, flag: str, training: str, naive: bool) -> dict:

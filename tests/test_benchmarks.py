@@ -348,3 +348,33 @@ def test_train_throughput_interleaves_two_presets():
         config = PRESETS[row["preset"]].config
         assert row["n_envs"] == config.n_envs
         assert np.isclose(row["env_steps_per_s"], config.env_steps_per_update / row["s_per_update"])
+
+
+def test_time_to_quality_pipelined_successor(tmp_path):
+    """paper_fast_pipelined is paper_fast with pipelined updates; it runs alone in its process
+    (python -m asks for two host devices: pipeline_devices 2) and in-process here on one device."""
+    import dataclasses
+
+    from benchmarks import time_to_quality as ttq
+    from dpdjax.config import PRESETS
+    from dpdjax.errors import UsageError
+    fast, piped = PRESETS["paper_fast"], PRESETS["paper_fast_pipelined"]
+    assert piped.config == dataclasses.replace(fast.config, pipeline=True, n_updates=piped.config.n_updates)
+    assert piped.hparams == fast.hparams
+    assert ttq.configuration(ttq.PIPELINED) == (piped.config, piped.hparams)
+    quick, _ = ttq.configuration(ttq.PIPELINED, "test")
+    assert quick == dataclasses.replace(ttq.configuration("paper_fast", "test")[0], pipeline=True)
+    with pytest.raises(UsageError, match="--configs"):
+        ttq.main(["--quick", "--configs", "paper_fast", ttq.PIPELINED, "--out", str(tmp_path)])
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = tmp_path / "two"
+    proc = subprocess.run([sys.executable, "-m", "benchmarks.time_to_quality", "--quick", "--configs", ttq.PIPELINED,
+                           "--out", str(out)], cwd=root, capture_output=True, text=True, timeout=900,
+                          env=dict(os.environ, PYTHONPATH=root))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    two = json.loads((out / "time_to_quality.json").read_text())["runs"][0]
+    assert ttq.main(["--quick", "--configs", ttq.PIPELINED, "--out", str(tmp_path / "one")]) == 0
+    one = json.loads((tmp_path / "one" / "time_to_quality.json").read_text())["runs"][0]
+    assert (two["pipeline_devices"], one["pipeline_devices"]) == (2, 1)
+    for a, b in zip(two["points"], one["points"]):  # the same algorithm on one or two devices
+        np.testing.assert_allclose(a["training_final_bound_m"], b["training_final_bound_m"], rtol=1e-4)

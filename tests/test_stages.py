@@ -19,7 +19,7 @@ from dpdjax.config import PRESETS, HParams, Preset, TrainConfig
 from dpdjax.env import EnvConfig
 from dpdjax.errors import UsageError
 from dpdjax.evaluation import heldout_worlds
-from dpdjax.stages import request_for_argv, stage_mesh
+from dpdjax.stages import chunk_for, on_first_device, pipeline_devices, request_for_argv, stage_mesh, stages_for
 from dpdjax.train import init_runner, make_chunk, make_components, rollout
 from dpdjax.training_run import train_run
 from experiments import generalist_curves
@@ -34,18 +34,21 @@ SCRIPT = textwrap.dedent("""
     import numpy as np
     from dpdjax.config import HParams
     from dpdjax.sharding import replicate
-    from dpdjax.stages import make_chunk, stage_mesh
+    from dpdjax.stages import chunk_for, on_first_device, pipeline_devices, stages_for
     from dpdjax.train import init_runner, make_components
     from test_stages import TINY
 
     assert jax.device_count() == 2, jax.device_count()
-    mesh = stage_mesh()
+    mesh = stages_for(TINY)
     runner = replicate(init_runner(make_components(TINY), jax.random.PRNGKey(3), HParams()), mesh)
-    runner, metrics = make_chunk(TINY, 3, mesh)(runner, HParams())
+    runner, metrics = chunk_for(TINY, 3, mesh)(runner, HParams())
+    first = on_first_device(runner.params, mesh)
     print(json.dumps(dict(metrics={k: np.asarray(v).tolist() for k, v in metrics.items()},
                           params=[np.asarray(x).ravel().tolist() for x in jax.tree.leaves(runner.params)],
                           pending=np.asarray(runner.pending.bounds).ravel().tolist(),
-                          devices=len(jax.tree.leaves(runner.params)[0].sharding.device_set))))
+                          devices=len(jax.tree.leaves(runner.params)[0].sharding.device_set),
+                          first=[str(d) for d in jax.tree.leaves(first)[0].sharding.device_set],
+                          recorded=pipeline_devices(TINY, mesh))))
 """)
 
 
@@ -78,7 +81,8 @@ def test_two_devices_give_the_one_device_results():
     stdout, stderr = proc.communicate(timeout=600)
     assert proc.returncode == 0, stderr[-3000:]
     staged = json.loads(stdout.strip().splitlines()[-1])
-    assert staged["devices"] == 2  # the runner is on both stages
+    assert staged["devices"] == 2 and staged["recorded"] == 2  # the runner is on both stages
+    assert staged["first"] == ["cpu:0"]  # evaluation's copy is on device 0 alone
     for k, v in metrics.items():
         np.testing.assert_allclose(staged["metrics"][k], np.asarray(v), rtol=1e-4, atol=1e-5, err_msg=k)
     for got, want in zip(staged["params"], jax.tree.leaves(runner.params)):
@@ -102,6 +106,21 @@ def test_a_resumed_pipelined_run_matches_the_uninterrupted_one(tmp_path):
 def test_a_pipelined_config_splits_no_episodes(tmp_path):
     with pytest.raises(UsageError, match="--devices"):
         train_run(str(tmp_path / "run"), TINY, HParams(), preset="test", seed=0, progress=False, n_devices=2)
+
+
+def test_one_device_trains_a_pipelined_config_in_the_one_device_program():
+    """Here (one device) no stages are made: the chunk is dpdjax.train's, the policy stays put,
+    and the run records one pipeline device (0 for a config without the pipeline)."""
+    assert jax.device_count() == 1
+    plain = dataclasses.replace(TINY, pipeline=False)
+    assert stages_for(TINY) is None and stages_for(plain) is None
+    assert (pipeline_devices(TINY, None), pipeline_devices(plain, None)) == (1, 0)
+    runner = init_runner(make_components(TINY), jax.random.PRNGKey(3), HParams())
+    assert on_first_device(runner.params, None) is runner.params
+    a, _ = chunk_for(TINY, 1, None)(runner, HParams())
+    b, _ = make_chunk(TINY, 1)(runner, HParams())
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def test_stages_need_two_devices_and_the_command_line_asks_for_them():
