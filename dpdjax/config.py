@@ -294,14 +294,17 @@ PRESETS["paper_fast"] = Preset(
 # two XLA host devices that share the machine's cores. The lag of one update is the learner's
 # only change; an update took 378 against paper_fast's 520 ms (1.37x, best of four interleaved
 # rounds, 2026-12-25 12:24 UTC; python -m benchmarks.pipeline_speedup --preset
-# paper_fast_pipelined --base paper_fast), so 1.3x the updates, 520, fill about paper_fast's wall
-# (benchmarks/time_to_quality.py; benchmarks/README.md).
+# paper_fast_pipelined --base paper_fast), so it gets 1.3x the updates, 520. In the time-to-quality
+# run that followed they took 189-209 s against paper_fast's 269-287 s for 400 (five seeds each,
+# 33,371 against 18,240 env-steps/s), with the same time to the threshold and final bound
+# (benchmarks/time_to_quality.py; benchmarks/README.md, "Time to quality").
 PIPELINED_FAST_UPDATES = 520
 PRESETS["paper_fast_pipelined"] = Preset(
     "paper_fast_pipelined", dataclasses.replace(PRESETS["paper_fast"].config, pipeline=True,
                                                 n_updates=PIPELINED_FAST_UPDATES),
     PRESETS["paper_fast"].hparams,
-    description="paper_fast pipelined over two devices (each update learns from the previous rollout)")
+    description="paper_fast pipelined over two devices (each update learns from the previous rollout), "
+                "520 updates, ~200 s of training on 2 cores")
 
 
 def _general_400_config(n_stations: int) -> TrainConfig:
